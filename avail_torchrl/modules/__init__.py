@@ -1,0 +1,1 @@
+"""avail_torchrl.modules."""
