@@ -1,0 +1,10 @@
+"""Test-wide settings: software EGL rendering and one torch thread per worker."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
