@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from milestone_factory import GRAPH, make_examples
 
 from avail_torchrl.milestones import (
     Milestone,
@@ -16,22 +17,6 @@ from avail_torchrl.milestones import (
     load_milestone_set,
     write_milestone_set,
 )
-
-GRAPH = MilestoneGraph(
-    (Milestone("reach", "grasp"), Milestone("grasp", "lift", 50), Milestone("lift", "reach"))
-)
-
-
-def make_examples(n=5, size=12, state_dim=4, seed=0):
-    rng = np.random.default_rng(seed)
-    return {
-        name: {
-            "cam0": rng.integers(0, 256, (n + z, size, size, 3), dtype=np.uint8),
-            "cam1": rng.integers(0, 256, (n + z, size, size, 3), dtype=np.uint8),
-            "state": rng.normal(size=(n + z, state_dim)).astype(np.float32),
-        }
-        for z, name in enumerate(GRAPH.names)
-    }
 
 
 @pytest.fixture
