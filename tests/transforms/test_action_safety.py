@@ -38,12 +38,13 @@ def test_applied_actions_are_bounded_and_rate_limited():
     check_env_specs(env)
     base.received.clear()
     td = env.reset()
+    start = td["safety_prev_action"].clone()
     for t in range(30):
         td["action"] = torch.full((2,), 5.0 if (t // 8) % 2 == 0 else -5.0)
         td = env.step(td)["next"].clone()
     applied = torch.stack(base.received)
     assert applied.abs().max() <= 0.5 + 1e-6
-    steps = torch.cat([applied[:1], applied.diff(dim=0)]).abs()
+    steps = torch.cat([start[None], applied]).diff(dim=0).abs()
     assert steps.max() <= 0.1 + 1e-6
     assert applied.abs().max() > 0.45  # it does move, up to the bounds
 
