@@ -35,7 +35,10 @@ class Config(dict):
         self[name] = value
 
     def to_dict(self) -> dict:
-        return copy.deepcopy(dict(self))
+        """A plain nested ``dict`` copy (for YAML, wandb, checkpoints)."""
+        return {
+            k: v.to_dict() if isinstance(v, Config) else copy.deepcopy(v) for k, v in self.items()
+        }
 
 
 def _merge(base: dict, update: Mapping) -> dict:
@@ -87,7 +90,9 @@ def apply_overrides(cfg: dict, overrides: Sequence[str]) -> dict:
         node = cfg
         for i, p in enumerate(parts[:-1]):
             if not isinstance(node.get(p), dict):
-                raise ConfigError(f"override '{item}': '{'.'.join(parts[: i + 1])}' is not a section")
+                raise ConfigError(
+                    f"override '{item}': '{'.'.join(parts[: i + 1])}' is not a section"
+                )
             node = node[p]
         if parts[-1] not in node:
             raise ConfigError(f"override '{item}': unknown key '{key}'")

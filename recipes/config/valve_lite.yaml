@@ -1,0 +1,31 @@
+# CPU, low-dimensional state: ValvePickupLite-v0 with proprioception + the valve's pose
+# (as MTRF's state-based runs). An ABLATION of the paper's pixel setting: the classifiers and
+# policies read `state` only; milestone images are still captured, for the contact sheet.
+defaults: valve
+device: cpu
+env:
+  id: avail_torchrl/ValvePickupLite-v0
+  pixels: false
+  image_size: 48
+  privileged_state: true
+collector:
+  total_frames: 60000
+  init_random_frames: 2000
+  frames_per_batch: 10
+buffer:
+  capacity: 100000
+  batch_size: 256
+droq:
+  utd: 4                    # deviation from DroQ's 20: 2 CPU cores (see bench/updates.py)
+  num_augmentations: 1
+  num_target_augmentations: 1
+vice:
+  use_state: true
+  num_cells: [256, 256]     # deviation from the paper's 3 x FC(512): state inputs are small
+task_predictor:
+  steps: 1000
+eval:
+  every: 10000
+  episodes: 10
+checkpoint:
+  every: 5000
