@@ -157,6 +157,10 @@ def main(argv=None) -> Path:
             rnd.transform.load_state_dict(restored["rnd"])
             rnd.optimizer.load_state_dict(restored["rnd_optimizer"])
         set_rng_state(restored["rng"])
+        print(
+            f"resumed {run_dir} at step {frames}: {sum(buffers.lengths())} transitions "
+            f"in buffers {buffers.lengths()}, {updates} updates"
+        )
     loggers = make_loggers(cfg, run_dir, wandb_id)
     if restored is not None:
         for lg, s in zip(loggers, restored["loggers"], strict=False):

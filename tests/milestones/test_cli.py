@@ -9,11 +9,12 @@ import sys
 import cv2
 import numpy as np
 import pytest
-from milestone_factory import GRAPH, make_examples
 
 from avail_torchrl.milestones import load_milestone_set
 from avail_torchrl.milestones.capture import MilestoneCapture, stdin_keys
 from avail_torchrl.milestones.cli import main
+
+from milestone_factory import GRAPH, make_examples
 
 
 @pytest.fixture

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from milestone_factory import GRAPH, make_examples
 
 from avail_torchrl.milestones import (
     Milestone,
@@ -17,6 +16,8 @@ from avail_torchrl.milestones import (
     load_milestone_set,
     write_milestone_set,
 )
+
+from milestone_factory import GRAPH, make_examples
 
 
 @pytest.fixture
