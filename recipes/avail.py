@@ -13,7 +13,7 @@ Usage::
 
     python recipes/avail.py --profile quick
     python recipes/avail.py --profile valve_lite method=sac_vice seed=1
-    python recipes/avail.py --profile valve_lite milestones.dir=my_task collector.total_frames=1e5
+    python recipes/avail.py --profile valve_lite milestones.dir=my_task collector.total_frames=100000
     python recipes/avail.py --resume runs/valve_lite_avail_learned_s0
 
 Profiles are ``recipes/config/*.yaml``; ``key.sub=value`` overrides any entry.
@@ -91,7 +91,7 @@ def step_metrics(data: TensorDictBase, spec) -> dict[str, float]:
         mask = milestone == z
         out[f"train/steps_{name}"] = float(mask.sum())
         if key is not None and mask.any() and ("next", key) in data.keys(True):
-            out[f"train/success_{name}"] = float(data["next", key].reshape(-1)[mask].mean())
+            out[f"train/success_{name}"] = float(data["next", key].reshape(-1)[mask].float().mean())
     if ("next", "resets") in data.keys(True):
         # the first placement counts as one reset; interventions are the ones after it
         out["train/interventions"] = float(data["next", "resets"].max()) - 1

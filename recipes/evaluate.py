@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from utils import (  # noqa: E402
     CONFIG_DIR,
+    gym_env,
     make_env,
     make_method_spec,
     make_milestone_set,
@@ -55,9 +56,8 @@ class FixedTaskPredictor(TaskPredictor):
 
 
 def _frames(env) -> np.ndarray | None:
-    gym_env = env.base_env._env
     try:
-        return np.asarray(gym_env.render())
+        return np.asarray(gym_env(env).render())
     except Exception:  # no render mode: no video
         return None
 
@@ -65,7 +65,7 @@ def _frames(env) -> np.ndarray | None:
 def random_initial_state(env) -> None:
     """A true reset of the reset-free task (``options={"hard": True}``): a random initial
     state. Segment ends inside the episode then stay reset-free, as during training."""
-    env.base_env._env.unwrapped.reset(options={"hard": True})
+    gym_env(env).unwrapped.reset(options={"hard": True})
 
 
 def run_episodes(

@@ -29,9 +29,7 @@ import yaml
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, GymEnv, RenameTransform, Transform, TransformedEnv
-from torchrl.envs.libs.gym import default_info_dict_reader
 from torchrl.envs.transforms import RNDTransform
 from torchrl.objectives import SoftUpdate
 from torchrl.objectives.rnd import RNDLoss
@@ -41,6 +39,7 @@ from torchrl.record.loggers.wandb import WandbLogger
 import avail_torchrl.envs  # noqa: F401  (registers the gymnasium ids)
 from avail_torchrl.config import Config, ConfigError
 from avail_torchrl.data.milestone_buffers import MilestoneReplayBuffers, make_storage
+from avail_torchrl.envs.torchrl_env import make_valve_env
 from avail_torchrl.milestones import (
     Milestone,
     MilestoneGraph,
@@ -59,8 +58,6 @@ from avail_torchrl.transforms.vice_reward import VICEReward
 
 CONFIG_DIR = Path(__file__).parent / "config"
 METHODS = ("avail", "sac_vice", "sac_sparse", "forward_backward", "r3l")
-# Ground truth the simulated tasks report in ``info``: evaluation and the oracle only.
-INFO_KEYS = ("success_reach", "success_reposition", "success_pickup", "oracle_milestone", "resets")
 
 
 # ----------------------------------------------------------------------------- run
@@ -217,26 +214,34 @@ def make_predictor(cfg: Config, ms: MilestoneSet, spec: MethodSpec, run_dir: Pat
 # ----------------------------------------------------------------------------- env
 
 
-def info_reader() -> default_info_dict_reader:
-    spec = {k: Unbounded(shape=(), dtype=torch.float32) for k in INFO_KEYS}
-    return default_info_dict_reader(list(INFO_KEYS), spec=Composite(spec))
+def make_base_env(cfg: Config, reset_free: bool = True, device: torch.device | None = None):
+    """The task as a TorchRL env with the project's keys (``state``, ground truth).
 
-
-def make_base_env(
-    cfg: Config, reset_free: bool = True, device: torch.device | None = None
-) -> GymEnv:
-    """The gymnasium task through TorchRL's ``GymEnv``, with its ground truth read from info."""
-    env = GymEnv(
-        cfg.env.id,
-        device=device,
-        pixels=cfg.env.pixels,
-        image_size=cfg.env.image_size,
-        privileged_state=cfg.env.privileged_state,
-        reset_free=reset_free,
-        **cfg.env.kwargs,
-    )
-    env.set_info_dict_reader(info_reader())
+    Built-in ``avail_torchrl/*`` tasks come through :func:`make_valve_env` (ground truth read
+    from ``info``); any other gymnasium id (e.g. a real robot's env) through ``GymEnv`` with
+    ``cfg.env.kwargs``, its ``observation`` renamed ``state`` when it has one.
+    """
+    if cfg.env.id.startswith("avail_torchrl/"):
+        return make_valve_env(
+            cfg.env.id,
+            device=device,
+            pixels=cfg.env.pixels,
+            image_size=cfg.env.image_size,
+            privileged_state=cfg.env.privileged_state,
+            reset_free=reset_free,
+            **cfg.env.kwargs,
+        )
+    env = GymEnv(cfg.env.id, device=device, **cfg.env.kwargs)
+    if "observation" in env.observation_spec and "state" not in env.observation_spec:
+        env = TransformedEnv(env, RenameTransform(["observation"], ["state"]))
     return env
+
+
+def gym_env(env):
+    """The gymnasium env at the bottom of a TorchRL env chain."""
+    while not hasattr(env, "_env"):
+        env = env.base_env
+    return env._env
 
 
 def make_env(
@@ -255,9 +260,6 @@ def make_env(
     return TransformedEnv(
         make_base_env(cfg, reset_free=reset_free, device=device),
         Compose(
-            # TorchRL's GymEnv renames a Dict observation's "state" to "observation";
-            # the milestone sets and every module here call it "state" (docs/conventions.md).
-            RenameTransform(["observation"], ["state"]),
             ActionSafety(safety.low, safety.high, max_delta=safety.max_delta),
             TaskSwitch.from_graph(predictor, spec.graph),
         ),
