@@ -184,7 +184,7 @@ def main(argv=None) -> Path:
         for opt in droq.optimizers.values():
             opt.step()
         droq.target_updater.step()
-        return {k: float(v) for k, v in loss_td.items() if v.numel() == 1}
+        return {k: float(v.detach()) for k, v in loss_td.items() if v.numel() == 1}
 
     def update_classifier(z: int) -> dict:
         vice.classifiers.train()
@@ -193,7 +193,7 @@ def main(argv=None) -> Path:
         vice.optimizer.zero_grad(set_to_none=True)
         out["loss_classifier"].backward()
         vice.optimizer.step()
-        return {k: float(v) for k, v in out.items() if v.numel() == 1}
+        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
 
     def update_rnd(z: int) -> dict:
         out = rnd.loss(buffers.sample_milestone(z).to(device))

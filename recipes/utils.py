@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -425,7 +426,10 @@ def make_buffers(
 ) -> MilestoneReplayBuffers:
     """One replay buffer per milestone; rewards are recomputed at sample time."""
     if cfg.buffer.storage == "memmap":
-        # A fresh scratch folder per process start (a reused memmap folder raises).
+        # A fresh scratch folder per process start (a reused memmap folder raises); the
+        # live folders of earlier (killed) processes hold nothing the checkpoint lacks.
+        for stale in (run_dir / "buffers").glob("pid*"):
+            shutil.rmtree(stale, ignore_errors=True)
         scratch = run_dir / "buffers" / f"pid{os.getpid()}"
         storage = make_storage("memmap", scratch_dir=scratch)
     else:
