@@ -186,14 +186,37 @@ def main(argv=None) -> Path:
         droq.target_updater.step()
         return {k: float(v.detach()) for k, v in loss_td.items() if v.numel() == 1}
 
-    def update_classifier(z: int) -> dict:
+    def update_classifiers() -> dict:
+        """One VICE step of every classifier whose buffer holds data.
+
+        The paper steps classifier z on D_z vs B_z while z practises. The K classifiers
+        share stacked parameters and one Adam, which would keep moving an idle classifier
+        on stale momentum, so every classifier with data steps together, each on its own
+        positives and its own buffer's negatives (``vice.batch_size`` of each).
+        """
+        ready = [z for z in spec.vice_milestones if buffers.ready(z, 1)]
+        if not ready:
+            return {}
         vice.classifiers.train()
-        negatives = buffers.sample_milestone(z, cfg.vice.batch_size).to(device)
+        negatives = torch.cat(
+            [buffers.sample_milestone(z, cfg.vice.batch_size) for z in ready], 0
+        ).to(device)
         out = vice.loss(negatives)
         vice.optimizer.zero_grad(set_to_none=True)
         out["loss_classifier"].backward()
         vice.optimizer.step()
-        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
+        return {f"vice/{k}": float(v.detach()) for k, v in out.items() if v.numel() == 1}
+
+    @torch.no_grad()
+    def classifier_metrics() -> dict:
+        """Per-milestone classifier accuracy on fresh positives and negatives (for logs)."""
+        out = {}
+        for z in spec.vice_milestones:
+            if buffers.ready(z, 1):
+                m = vice.loss(buffers.sample_milestone(z, cfg.vice.batch_size).to(device))
+                for k in ("accuracy_positive", "accuracy_negative", "mean_logit"):
+                    out[f"vice/{k}_{names[z]}"] = float(m[k])
+        return out
 
     def update_rnd(z: int) -> dict:
         out = rnd.loss(buffers.sample_milestone(z).to(device))
@@ -233,15 +256,14 @@ def main(argv=None) -> Path:
                     for _ in range(int(cfg.droq.utd) * n_z):
                         metrics.update({f"{k}_{names[z]}": v for k, v in update_policy(z).items()})
                         updates += 1
-                if spec.rewards[z] == "vice":
-                    with timeit("update/vice"):
-                        for _ in range(int(cfg.vice.steps_per_iter) * n_z):
-                            out = update_classifier(z)
-                            metrics.update({f"vice/{k}_{names[z]}": v for k, v in out.items()})
-                elif spec.rewards[z] == "rnd":
+                if spec.rewards[z] == "rnd":
                     with timeit("update/rnd"):
                         for _ in range(n_z):
                             metrics.update(update_rnd(z))
+            if vice is not None:
+                with timeit("update/vice"):
+                    for _ in range(int(cfg.vice.steps_per_iter) * data.numel()):
+                        metrics.update(update_classifiers())
         for k, v in metrics.items():
             window.setdefault(k, []).append(v)
         pbar.update(data.numel())
@@ -249,6 +271,8 @@ def main(argv=None) -> Path:
 
         if frames // log_every > prev // log_every or frames >= total:
             row = {k: sum(v) / len(v) for k, v in window.items()}
+            if vice is not None:
+                row.update(classifier_metrics())
             row.update({f"time/{k}": v for k, v in timeit.todict(percall=False).items()})
             row["time/steps_per_s"] = (frames - f0) / max(time.time() - t0, 1e-9)
             row["train/updates"] = updates
