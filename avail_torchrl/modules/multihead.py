@@ -15,8 +15,8 @@ Design notes (why it is built this way):
   them. With a single stacked ``[K, ...]`` parameter the other heads would get zero
   gradients, yet Adam's running moments would keep moving them for tens of steps after every
   switch (and weight decay would shrink them): the heads would no longer be the paper's
-  separately optimised networks. Where a batched computation over heads is needed (below) the
-  heads are stacked on the fly, which costs one small copy per call.
+  separately optimised networks. (Mixed batches pay for this with one call per milestone
+  present instead of one batched matmul; with K = 3 heads that is cheap.)
 * **Three routing paths, all vmap-safe.** TorchRL's ``SACLoss`` vmaps its critics over stacked
   critic parameters with ``in_dims=(None, 0)`` (``randomness="different"`` with dropout), so
   the ``milestone`` tensor it passes is a plain tensor even inside ``vmap``; that allows a
@@ -164,12 +164,14 @@ class MilestoneMLP(nn.Module):
         flat_m = milestone.reshape(-1)
         if flat_m.numel() == 0:
             return self.heads[0](x)
-        counts = torch.bincount(flat_m, minlength=self.num_milestones).tolist()
-        if len(counts) > self.num_milestones or bool((flat_m < 0).any()):
+        k = self.num_milestones
+        # one host sync: bin 0 counts values < 0, bin K + 1 values >= K
+        counts = torch.bincount((flat_m + 1).clamp(0, k + 1), minlength=k + 2).tolist()
+        if counts[0] or counts[-1]:
             raise IndexError(
-                f"milestone values must lie in [0, {self.num_milestones}), got "
-                f"{flat_m.min().item()}..{flat_m.max().item()}"
+                f"milestone values must lie in [0, {k}), got {flat_m.unique().tolist()}"
             )
+        counts = counts[1:-1]
         present = [z for z, c in enumerate(counts) if c]
         if len(present) == 1:
             # the usual case (a batch from one buffer B_z): no gather, other heads untouched

@@ -1,0 +1,244 @@
+"""MilestoneMLP routing, vmap, gradient isolation; the K-head actor with SACLoss and a Collector."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SACLoss
+
+from avail_torchrl.modules.multihead import (
+    MilestoneMLP,
+    make_milestone_actor,
+    make_milestone_qvalue,
+)
+from avail_torchrl.modules.task_predictors import NaiveTaskPredictor
+from avail_torchrl.transforms.task_switch import TaskSwitch
+
+from toy_envs import ToyPixelEnv
+
+K = 3
+
+
+def per_head_reference(net: MilestoneMLP, x: torch.Tensor, milestone: torch.Tensor):
+    return torch.stack([net.heads[int(m)](xi) for xi, m in zip(x, milestone)])
+
+
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_routing_matches_per_head(layer_norm):
+    torch.manual_seed(0)
+    net = MilestoneMLP(5, 3, K, num_cells=(16, 16), layer_norm=layer_norm).eval()
+    x = torch.randn(12, 5)
+    milestone = torch.tensor([0, 2, 1, 1, 0, 2, 2, 0, 1, 0, 2, 1])
+    out = net(x, milestone)
+    torch.testing.assert_close(out, per_head_reference(net, x, milestone))
+    # one-milestone batch, trailing singleton milestone dim, python int
+    torch.testing.assert_close(net(x, torch.full((12, 1), 2)), net.heads[2](x))
+    torch.testing.assert_close(net(x, 1), net.heads[1](x))
+    # several feature tensors are concatenated
+    torch.testing.assert_close(net(x[:, :2], x[:, 2:], milestone), out)
+    # heads differ (independent initialisation)
+    assert not torch.allclose(net.heads[0](x), net.heads[1](x))
+
+
+def test_batch_dims_and_errors():
+    net = MilestoneMLP(4, 2, K, num_cells=(8,))
+    x = torch.randn(2, 3, 4)
+    m = torch.randint(0, K, (2, 3))
+    out = net(x, m)
+    assert out.shape == (2, 3, 2)
+    torch.testing.assert_close(
+        out.reshape(6, 2), per_head_reference(net, x.reshape(6, 4), m.flatten())
+    )
+    with pytest.raises(IndexError):
+        net(x, torch.full((2, 3), K))
+    with pytest.raises(IndexError):
+        net(x, torch.full((2, 3), -1))
+
+
+def test_hidden_block_order_is_droq():
+    net = MilestoneMLP(4, 1, 2, num_cells=(8, 8), dropout=0.01, layer_norm=True)
+    kinds = [type(m).__name__ for m in net.heads[0]]
+    assert kinds == [
+        "Linear", "Dropout", "LayerNorm", "ReLU",
+        "Linear", "Dropout", "LayerNorm", "ReLU",
+        "Linear",
+    ]  # fmt: skip
+
+
+def test_vmap_over_stacked_params_equals_per_head():
+    """As SACLoss does: vmap over 2 stacked copies of the parameters, mixed milestones."""
+    torch.manual_seed(0)
+    net = MilestoneMLP(4, 1, K, num_cells=(8, 8), layer_norm=True)
+    params = TensorDict.from_module(net)
+    stacked = torch.stack([params, params.apply(lambda p: p + 0.1 * torch.randn_like(p))])
+    x = torch.randn(10, 4)
+    milestone = torch.tensor([0, 1, 2, 2, 1, 0, 0, 2, 1, 1])
+
+    def call(p):
+        with p.to_module(net):
+            return net(x, milestone)
+
+    out = torch.vmap(call, (0,))(stacked)
+    for i in range(2):
+        with stacked[i].to_module(net):
+            torch.testing.assert_close(out[i], per_head_reference(net, x, milestone))
+
+
+def test_vmap_with_batched_milestone_uses_gather():
+    torch.manual_seed(0)
+    net = MilestoneMLP(4, 2, K, num_cells=(8,))
+    x = torch.randn(6, 4)
+    milestones = torch.randint(0, K, (5, 6))
+    out = torch.vmap(lambda m: net(x, m))(milestones)
+    for i in range(5):
+        torch.testing.assert_close(out[i], per_head_reference(net, x, milestones[i]))
+
+
+def test_dropout_under_vmap_randomness_different():
+    net = MilestoneMLP(4, 1, K, num_cells=(32,), dropout=0.5)
+    stacked = torch.stack([TensorDict.from_module(net)] * 2)
+    x = torch.randn(64, 4)
+
+    def call(p):
+        with p.to_module(net):
+            return net(x, torch.zeros(64, dtype=torch.long))
+
+    out = torch.vmap(call, randomness="different")(stacked)
+    assert not torch.allclose(out[0], out[1])  # identical params, different dropout masks
+
+
+def _head_grads(named_parameters):
+    """{head index: total |grad| or None} from names like '...heads.<z>.<layer>...'."""
+    grads: dict[int, float | None] = {}
+    for name, p in named_parameters:
+        parts = name.split(".")
+        if "heads" not in parts:
+            continue
+        z = int(parts[parts.index("heads") + 1])
+        g = None if p.grad is None else float(p.grad.abs().sum())
+        if g is not None:
+            grads[z] = grads.get(z, 0.0) + g
+        else:
+            grads.setdefault(z, None)
+    return grads
+
+
+def test_gradient_reaches_only_own_head():
+    torch.manual_seed(0)
+    net = MilestoneMLP(4, 1, K, num_cells=(8,))
+    x = torch.randn(9, 4)
+    # one-milestone batch: the other heads are not even in the graph (Adam skips them)
+    net(x, torch.full((9,), 1)).sum().backward()
+    grads = _head_grads(net.named_parameters())
+    assert grads[1] > 0 and grads[0] is None and grads[2] is None
+    net.zero_grad(set_to_none=True)
+    # mixed batch, loss of milestone 2's rows only
+    milestone = torch.tensor([0, 2, 1, 2, 0, 1, 2, 0, 1])
+    out = net(x, milestone)
+    out[milestone == 2].sum().backward()
+    grads = _head_grads(net.named_parameters())
+    assert grads[2] > 0
+    assert not grads.get(0) and not grads.get(1)
+
+
+def _sac_batch(milestone: torch.Tensor, obs_dim=4, act_dim=2):
+    b = milestone.shape[0]
+    return TensorDict(
+        {
+            "state": torch.randn(b, obs_dim),
+            "action": torch.rand(b, act_dim) * 2 - 1,
+            "milestone": milestone,
+            "next": {
+                "state": torch.randn(b, obs_dim),
+                "milestone": milestone,
+                "reward": torch.randn(b, 1),
+                "done": torch.zeros(b, 1, dtype=torch.bool),
+                "terminated": torch.zeros(b, 1, dtype=torch.bool),
+            },
+        },
+        [b],
+    )
+
+
+def test_sac_loss_two_critics_gradient_isolation():
+    """TorchRL SACLoss (2 vmapped DroQ critics, dropout) on a batch of milestone 2 only."""
+    torch.manual_seed(0)
+    env = ToyPixelEnv()
+    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16, 16))
+    qvalue = make_milestone_qvalue(
+        K, in_features=6, num_cells=(16, 16), dropout=0.01, layer_norm=True
+    )
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2)
+    out = loss(_sac_batch(torch.full((16,), 2)))
+    (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+    grads = _head_grads(loss.named_parameters())
+    assert grads[2] > 0
+    assert grads[0] is None and grads[1] is None
+    # a mixed batch trains every present head
+    loss.zero_grad(set_to_none=True)
+    out = loss(_sac_batch(torch.tensor([0, 1, 2, 0] * 4)))
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    grads = _head_grads(loss.named_parameters())
+    assert all(grads[z] for z in range(K))
+
+
+def test_actor_exploration_modes_route_by_milestone():
+    torch.manual_seed(0)
+    env = ToyPixelEnv()
+    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16,))
+    state = torch.randn(6, 4)
+    milestone = torch.tensor([0, 1, 2, 0, 1, 2])
+    td = TensorDict({"state": state, "milestone": milestone}, [6])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a1 = actor(td.clone())["action"]
+        a2 = actor(td.clone())["action"]
+    torch.testing.assert_close(a1, a2)
+    # deterministic action = tanh(loc) of the row's own head
+    heads = actor.module[0].module[0].module
+    loc = torch.stack([heads.heads[int(m)](s)[:2] for s, m in zip(state, milestone)])
+    torch.testing.assert_close(a1, torch.tanh(loc), atol=1e-4, rtol=1e-4)
+    with set_exploration_type(ExplorationType.RANDOM):
+        r1 = actor(td.clone())["action"]
+        r2 = actor(td.clone())["action"]
+    assert not torch.allclose(r1, r2)
+    assert env.action_spec.is_in(r1)
+
+
+@pytest.mark.parametrize("mode", ["random", "deterministic"])
+def test_actor_in_collector_with_task_switch(mode):
+    torch.manual_seed(0)
+    env = TransformedEnv(ToyPixelEnv(seed=0), TaskSwitch(NaiveTaskPredictor(K), horizons=3))
+    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16,))
+    exploration = ExplorationType.RANDOM if mode == "random" else ExplorationType.DETERMINISTIC
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=9,
+        total_frames=18,
+        exploration_type=exploration,
+        auto_register_policy_transforms=False,
+    )
+    data = torch.cat([b.clone() for b in collector])
+    collector.shutdown()
+    assert data["milestone"].tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2] * 2
+    assert env.action_spec.is_in(data["action"])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        replay = actor(data.select("state", "milestone").clone())["action"]
+        wrong = actor(data.select("state").set("milestone", (data["milestone"] + 1) % K))
+    if mode == "deterministic":
+        # the collector ran the acting milestone's head
+        torch.testing.assert_close(data["action"], replay)
+        assert not torch.allclose(data["action"], wrong["action"])
+    else:
+        assert not torch.allclose(data["action"], replay)  # sampled, not the mean
+
+
+def test_value_operator_reads_keys():
+    q = make_milestone_qvalue(K, in_features=6, num_cells=(8,))
+    assert isinstance(q, TensorDictModule)
+    assert q.in_keys == ["state", "action", "milestone"]
