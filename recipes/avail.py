@@ -194,7 +194,7 @@ def main(argv=None) -> Path:
         on stale momentum, so every classifier with data steps together, each on its own
         positives and its own buffer's negatives (``vice.batch_size`` of each).
         """
-        ready = [z for z in spec.vice_milestones if buffers.ready(z, 1)]
+        ready = [z for z in spec.vice_milestones if buffers.ready(z, 2)]
         if not ready:
             return {}
         vice.classifiers.train()
@@ -212,7 +212,7 @@ def main(argv=None) -> Path:
         """Per-milestone classifier accuracy on fresh positives and negatives (for logs)."""
         out = {}
         for z in spec.vice_milestones:
-            if buffers.ready(z, 1):
+            if buffers.ready(z, 2):
                 m = vice.loss(buffers.sample_milestone(z, cfg.vice.batch_size).to(device))
                 for k in ("accuracy_positive", "accuracy_negative", "mean_logit"):
                     out[f"vice/{k}_{names[z]}"] = float(m[k])

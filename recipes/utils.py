@@ -39,6 +39,7 @@ from torchrl.record.loggers.wandb import WandbLogger
 
 import avail_torchrl.envs  # noqa: F401  (registers the gymnasium ids)
 from avail_torchrl.config import Config, ConfigError
+from avail_torchrl.data.compact import CompactRandomSampler, make_compact_storage
 from avail_torchrl.data.milestone_buffers import MilestoneReplayBuffers, make_storage
 from avail_torchrl.envs.torchrl_env import make_valve_env
 from avail_torchrl.milestones import (
@@ -89,6 +90,8 @@ def check_config(cfg: Config) -> None:
             problems.append(f"collector.{key} must be positive")
     if cfg.droq.utd < 0 or cfg.vice.steps_per_iter < 0:
         problems.append("droq.utd and vice.steps_per_iter must be >= 0")
+    if cfg.buffer.storage not in ("compact", "memmap", "tensor"):
+        problems.append("buffer.storage must be compact, memmap or tensor")
     if cfg.logger.wandb not in ("offline", "online", "disabled"):
         problems.append("logger.wandb must be offline, online or disabled")
     if problems:
@@ -424,14 +427,24 @@ class _SharedRND(Transform):
 def make_buffers(
     cfg: Config, spec: MethodSpec, run_dir: Path, vice: ViceParts | None, rnd: RNDParts | None
 ) -> MilestoneReplayBuffers:
-    """One replay buffer per milestone; rewards are recomputed at sample time."""
-    if cfg.buffer.storage == "memmap":
+    """One replay buffer per milestone; rewards are recomputed at sample time.
+
+    ``buffer.storage``: ``compact`` (memory-mapped on disk in the run folder, camera frames
+    stored once: a transition's next frame is read from its successor row), ``memmap``
+    (plain TorchRL memmap) or ``tensor`` (RAM).
+    """
+    sampler = None
+    if cfg.buffer.storage in ("compact", "memmap"):
         # A fresh scratch folder per process start (a reused memmap folder raises); the
         # live folders of earlier (killed) processes hold nothing the checkpoint lacks.
         for stale in (run_dir / "buffers").glob("pid*"):
             shutil.rmtree(stale, ignore_errors=True)
         scratch = run_dir / "buffers" / f"pid{os.getpid()}"
-        storage = make_storage("memmap", scratch_dir=scratch)
+        if cfg.buffer.storage == "compact":
+            storage = make_compact_storage(scratch)
+            sampler = _compact_sampler
+        else:
+            storage = make_storage("memmap", scratch_dir=scratch)
     else:
         storage = make_storage("tensor")
     return MilestoneReplayBuffers(
@@ -439,9 +452,14 @@ def make_buffers(
         capacity=cfg.buffer.capacity,
         batch_size=cfg.buffer.batch_size,
         storage_factory=storage,
+        sampler_factory=sampler,
         transform_factory=lambda z: reward_transform(spec.rewards[z], vice, rnd, cfg),
         names=spec.graph.names,
     )
+
+
+def _compact_sampler(z: int) -> CompactRandomSampler:
+    return CompactRandomSampler()
 
 
 def make_collector(

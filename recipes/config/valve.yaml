@@ -30,7 +30,7 @@ collector:
   frames_per_batch: 1       # paper Algorithm 1: update after every environment step
 buffer:
   capacity: 500000          # per milestone
-  storage: memmap           # memmap (on disk, in the run folder) | tensor (RAM)
+  storage: compact          # compact (on disk, frames stored once) | memmap | tensor (RAM)
   batch_size: 256
 droq:
   utd: 20                   # critic/actor updates per environment step (DroQ: G=20)
