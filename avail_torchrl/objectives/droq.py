@@ -1,0 +1,436 @@
+"""DroQ with DrQ image augmentation: the loss that trains each milestone's policy in AVAIL.
+
+AVAIL (appendix "Reinforcement Learning from Images") trains every milestone policy with
+DroQ (Hiraoka et al. 2021, "Dropout Q-Functions for Doubly Efficient Reinforcement
+Learning") from images with DrQ's random shifts (Kostrikov et al. 2020, "Image Augmentation
+Is All You Need"):
+
+.. math::
+
+    y_i = r_i + \\gamma \\frac{1}{L} \\sum_{l=1}^{L} V(f(s'_i, \\nu'_{i,l})), \\qquad
+    \\mathcal{L}_Q = \\frac{1}{M} \\sum_{m=1}^{M} \\sum_{j=1}^{2}
+        \\big(Q_{\\theta_j}(f(s_i, \\nu_{i,m}), a_i) - y_i\\big)^2,
+
+with :math:`V(s') = \\min_j Q_{\\bar\\theta_j}(s', a') - \\alpha \\log \\pi(a'|s')`,
+:math:`a' \\sim \\pi(\\cdot|s')` (SAC), and the actor's Q estimate averaged over the same M
+shifts of :math:`s`. :class:`DroQLoss` is TorchRL's :class:`~torchrl.objectives.SACLoss`
+(which gives the two vmapped critics, their target parameters for
+:class:`~torchrl.objectives.SoftUpdate`, the value estimator, the temperature and its
+tuning) plus what DroQ and DrQ add: the augmentation, the shared encoder and per-milestone
+temperatures.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.objectives import SACLoss
+from torchrl.objectives.utils import distance_loss
+
+from avail_torchrl.transforms.random_shift import DEFAULT_PAD, random_shift
+
+__all__ = ["DroQLoss"]
+
+
+class DroQLoss(SACLoss):
+    """DroQ loss (Hiraoka et al. 2021) with DrQ random shifts (Kostrikov et al. 2020).
+
+    Built on :class:`~torchrl.objectives.SACLoss` (SAC v2, two critics, min target): the
+    target is SACLoss's ``_compute_target_v2`` (so its value estimator, target critic
+    parameters and temperature), the critics are its vmapped Q-networks and the actor and
+    temperature losses are its own. What DroQLoss adds:
+
+    - **Dropout critics with dropout active in the targets.** The critics carry
+      Linear -> Dropout -> LayerNorm -> ReLU blocks
+      (:func:`~avail_torchrl.modules.actor_critic.make_qvalue_head`); the loss stays in
+      ``train()`` mode when computing targets, and SACLoss vmaps the two critics with
+      ``randomness="different"``, so each critic draws its own dropout mask.
+    - **Random shifts.** The critic loss is averaged over ``num_augmentations`` (M) random
+      shifts of s, the target over ``num_target_augmentations`` (L) random shifts of s'.
+      The actor and temperature losses use the same M shifted copies of s (the appendix's
+      :math:`\\frac{1}{M}\\sum_m Q(f(s_i), a_m)` with :math:`a_m \\sim \\pi(\\cdot|f(s_i))`).
+    - **A shared encoder trained by the critic only.** ``encoder_network`` maps the raw
+      observation to features once per shifted copy; the critic loss backpropagates into
+      it, the actor reads the features detached. The features of s' (for the next action
+      and the target critics) come from the online encoder without gradient: there is no
+      target encoder (DrQ-v2; DrQ v1 soft-updates a copy of the encoder with the critic).
+    - **K milestones.** With K-head actor and critics
+      (:class:`~avail_torchrl.modules.multihead.MilestoneMLP`) every row is routed to the
+      heads of its ``milestone``; ``num_milestones=K`` also gives each milestone its own
+      temperature (the paper trains a separate SAC per milestone). One call updates the
+      milestones present in the batch; the other heads and temperatures get no gradient.
+      The target of a transition uses the heads of its root ``milestone`` (the policy that
+      acted), also for s', whatever ``("next", "milestone")`` says.
+
+    Defaults: the paper's appendix ("Shared RL Hyperparameters": gamma 0.99, target and
+    actor update every step) for what it gives; Adam 3e-4, batch 256, ``tau=0.005`` for
+    :class:`~torchrl.objectives.SoftUpdate` and the update-to-data ratio (DroQ: G=20) are
+    set by the recipe's optimiser, sampler and loop, not here. Target entropy -|A| comes
+    from the actor's action spec (``target_entropy="auto"``). Where the paper is silent:
+
+    - M = L = 2: DrQ's setting (its paper's main results use K=2 target and M=2 Q
+      augmentations; its official replay buffer returns two independently shifted copies of
+      s and of s', every copy shifted, as here). DrQ-v2 uses M = L = 1, which halves the
+      encoder cost.
+    - ``pad=4``: DrQ at 84 x 84.
+    - ``loss_function="l2"``: squared error as in SAC, DroQ and DrQ (SACLoss defaults to
+      smooth L1); TorchRL's ``"l2"`` has no 1/2 factor.
+    - ``alpha_init=1.0``: SACLoss's default and the DroQ/REDQ reference's (log alpha = 0).
+      DrQ starts at 0.1.
+
+    Dropout is on while the loss is in ``train()`` mode (the default). ``loss.eval()``
+    switches it off in the critics and their targets: unlike SACLoss, whose functional
+    networks sit outside ``_modules`` and ignore ``train``/``eval``, DroQLoss forwards the
+    mode to them.
+
+    Args:
+        actor_network: the actor head, a ``ProbabilisticActor`` reading the encoder's
+            output keys (pixels) or the observation (state-only).
+        qvalue_network: the critic head, reading the same keys plus the action; expanded
+            into ``num_qvalue_nets`` critics by SACLoss.
+        encoder_network: the shared observation encoder, a ``TensorDictModule`` from the raw
+            observation keys to the heads' feature keys; ``None`` for state-only networks.
+        num_qvalue_nets: number of critics (DroQ: 2).
+        num_augmentations: M, shifted copies of s for the critic, actor and temperature
+            losses.
+        num_target_augmentations: L, shifted copies of s' averaged in the target.
+        image_keys: entries of the observation that are images and get shifted. Defaults
+            to the encoder's in_keys that are neither ``state`` nor ``milestone`` when an
+            encoder is given, else none (then M and L copies of a state would only
+            resample dropout, so they are forced to 1).
+        pad: largest shift in pixels (DrQ: 4).
+        channels_last: images in the camera layout ``(..., H, W, C)`` (conventions) or not.
+        num_milestones: K for one temperature per milestone (needs the ``milestone`` key in
+            the batch); ``None`` for one temperature.
+        loss_function: critic regression loss (``"l2"``).
+        alpha_init: initial temperature.
+        target_entropy: ``"auto"`` (-|A| from the action spec) or a number.
+        **kwargs: other :class:`~torchrl.objectives.SACLoss` arguments (``action_spec``,
+            ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ``deactivate_vmap``, ...).
+            ``reduction`` must be ``"mean"`` or ``"sum"``.
+
+    Example:
+        >>> from torchrl.data import Bounded
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from avail_torchrl.modules.actor_critic import make_droq_networks
+        >>> spec = Bounded(-1.0, 1.0, (2,))
+        >>> nets = make_droq_networks(spec, image_size=16, state_dim=4, num_milestones=3)
+        >>> loss = DroQLoss(nets.actor, nets.qvalue, nets.encoder, num_milestones=3)
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> updater = SoftUpdate(loss, tau=0.005)
+        >>> n = 8
+        >>> cam = lambda: torch.randint(0, 255, (n, 16, 16, 3), dtype=torch.uint8)
+        >>> td = TensorDict({
+        ...     "cam0": cam(), "cam1": cam(), "state": torch.randn(n, 4),
+        ...     "action": torch.rand(n, 2) * 2 - 1, "milestone": torch.full((n,), 1),
+        ...     "next": {"cam0": cam(), "cam1": cam(), "state": torch.randn(n, 4),
+        ...              "reward": torch.randn(n, 1), "done": torch.zeros(n, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(n, 1, dtype=torch.bool)},
+        ... }, batch_size=[n])
+        >>> out = loss(td)
+        >>> sorted(out.keys())
+        ['alpha', 'entropy', 'loss_actor', 'loss_alpha', 'loss_qvalue']
+        >>> (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        >>> updater.step()
+    """
+
+    @dataclass
+    class _AcceptedKeys(SACLoss._AcceptedKeys):
+        """Tensordict keys DroQLoss reads and writes, on top of :class:`SACLoss`'s.
+
+        Attributes:
+            action, value, state_action_value, log_prob, priority, reward, done,
+                terminated, priority_weight: as in :class:`~torchrl.objectives.SACLoss`.
+            milestone (NestedKey): the milestone whose policy acted (int64, batch shape);
+                routes K-head networks and per-milestone temperatures. Defaults to
+                ``"milestone"`` (``docs/conventions.md``).
+        """
+
+        milestone: NestedKey = "milestone"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    encoder_network: TensorDictModule | None
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule,
+        encoder_network: TensorDictModule | None = None,
+        *,
+        num_qvalue_nets: int = 2,
+        num_augmentations: int = 2,
+        num_target_augmentations: int = 2,
+        image_keys: Sequence[NestedKey] | None = None,
+        pad: int = DEFAULT_PAD,
+        channels_last: bool = True,
+        num_milestones: int | None = None,
+        loss_function: str = "l2",
+        alpha_init: float = 1.0,
+        target_entropy: str | float = "auto",
+        **kwargs,
+    ) -> None:
+        reduction = kwargs.get("reduction") or "mean"
+        if reduction not in ("mean", "sum"):
+            raise ValueError(f"DroQLoss supports reduction 'mean' or 'sum', got {reduction!r}")
+        if num_augmentations < 1 or num_target_augmentations < 1:
+            raise ValueError("num_augmentations and num_target_augmentations must be >= 1")
+        super().__init__(
+            actor_network,
+            qvalue_network,
+            num_qvalue_nets=num_qvalue_nets,
+            loss_function=loss_function,
+            alpha_init=alpha_init,
+            target_entropy=target_entropy,
+            **kwargs,
+        )
+        # A plain submodule, not a functional copy: its parameters are the ones the policy
+        # uses, and there is no target encoder (see the class docstring).
+        self.encoder_network = encoder_network
+        if image_keys is None:
+            if encoder_network is None:
+                image_keys = ()
+            else:
+                skip = {"state", self.tensor_keys.milestone}
+                image_keys = [k for k in encoder_network.in_keys if k not in skip]
+        self.image_keys = list(image_keys)
+        if not self.image_keys:
+            num_augmentations = num_target_augmentations = 1
+        self.num_augmentations = int(num_augmentations)
+        self.num_target_augmentations = int(num_target_augmentations)
+        self.pad = int(pad)
+        self.channels_last = bool(channels_last)
+        self.num_milestones = num_milestones
+        if num_milestones is not None and num_milestones > 1:
+            # One temperature per milestone: each pi_z is its own SAC agent in the paper.
+            del self.log_alpha
+            log_alpha = torch.full((num_milestones,), math.log(alpha_init))
+            if self.fixed_alpha:
+                self.register_buffer("log_alpha", log_alpha.to(self.alpha_init.device))
+            else:
+                self.register_parameter("log_alpha", nn.Parameter(log_alpha))
+        # Index into log_alpha for the rows being processed (set inside forward only).
+        self._alpha_index: Tensor | None = None
+        self._in_keys = None
+
+    def train(self, mode: bool = True) -> DroQLoss:
+        """Set the mode of the loss and of its actor and critic networks (dropout)."""
+        super().train(mode)
+        # SACLoss keeps these modules in __dict__, out of reach of nn.Module.train.
+        for name in ("actor_network", "qvalue_network"):
+            net = getattr(self, name, None)
+            if net is not None:
+                net.train(mode)
+        return self
+
+    # -- keys ----------------------------------------------------------------------------
+    def _observation_keys(self) -> list[NestedKey]:
+        """Raw observation keys the loss needs (at the root and under ``"next"``)."""
+        # getattr: SACLoss.__init__ sets keys before the encoder is registered
+        encoder = getattr(self, "encoder_network", None)
+        if encoder is not None:
+            keys = list(encoder.in_keys)
+            feats = set(encoder.out_keys)
+        else:
+            keys, feats = [], set()
+        for k in (*self.actor_network.in_keys, *self.qvalue_network.in_keys):
+            if k not in feats and k != self.tensor_keys.action and k not in keys:
+                keys.append(k)
+        return keys
+
+    def _set_in_keys(self):
+        obs = self._observation_keys()
+        keys = [
+            self.tensor_keys.action,
+            ("next", self.tensor_keys.reward),
+            ("next", self.tensor_keys.done),
+            ("next", self.tensor_keys.terminated),
+            *obs,
+            *[("next", k) for k in obs if k != self.tensor_keys.milestone],
+        ]
+        self._in_keys = list(dict.fromkeys(keys))
+
+    # -- augmentation and encoding --------------------------------------------------------
+    def augment(self, observation: TensorDictBase, num_copies: int) -> TensorDictBase:
+        """``num_copies`` copies of ``observation`` (batch ``[B]`` -> ``[num_copies, B]``),
+        each image independently shifted; other entries are expanded views."""
+        out = observation.expand(num_copies, *observation.batch_size).clone(False)
+        for key in self.image_keys:
+            img = observation.get(key)
+            img = img.expand(num_copies, *img.shape)
+            out.set(key, random_shift(img, self.pad, channels_last=self.channels_last))
+        return out
+
+    def encode(self, observation: TensorDictBase) -> TensorDictBase:
+        """Run the shared encoder (if any); writes its feature keys in place."""
+        if self.encoder_network is not None:
+            self.encoder_network(observation)
+        return observation
+
+    def _observation(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.select(*self._observation_keys(), strict=False)
+
+    def _next_observation(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = [k for k in self._observation_keys() if k != self.tensor_keys.milestone]
+        next_obs = tensordict.get("next").select(*keys, strict=False)
+        milestone = tensordict.get(self.tensor_keys.milestone, None)
+        if milestone is not None:
+            # The value of s' under the policy that acted: root milestone, not next's.
+            next_obs.set(self.tensor_keys.milestone, milestone)
+        return next_obs
+
+    # -- targets ---------------------------------------------------------------------------
+    def compute_target(self, tensordict: TensorDictBase) -> Tensor:
+        """Target y (batch shape ``[B]``), averaged over L shifts of s'; no gradient.
+
+        The next action is sampled from the current actor on the online encoder's features
+        of the shifted s'; the value is SACLoss's min over target critics minus
+        alpha log pi, bootstrapped by its value estimator (TD(0) by default).
+        """
+        num = self.num_target_augmentations
+        with torch.no_grad():
+            next_obs = self.encode(self.augment(self._next_observation(tensordict), num))
+            nxt = tensordict.get("next")
+            for key in (
+                self.tensor_keys.reward,
+                self.tensor_keys.done,
+                self.tensor_keys.terminated,
+            ):
+                value = nxt.get(key, None)
+                if value is not None:
+                    next_obs.set(key, value.expand(num, *value.shape))
+            target_td = TensorDict._new_unsafe(
+                {"next": next_obs}, batch_size=next_obs.batch_size, device=tensordict.device
+            )
+            self._alpha_index = self._milestone_index(tensordict, trailing=1)
+            try:
+                target = self._compute_target_v2(target_td)
+            finally:
+                self._alpha_index = None
+            # r + gamma * mean_l V_l == mean_l (r + gamma * V_l): TD(0) is linear in V.
+            return target.mean(0)
+
+    # -- temperature ---------------------------------------------------------------------
+    def _milestone_index(self, tensordict: TensorDictBase, trailing: int = 0) -> Tensor | None:
+        if self.num_milestones is None or self.num_milestones <= 1:
+            return None
+        milestone = tensordict.get(self.tensor_keys.milestone).long()
+        if milestone.shape != tensordict.batch_size:
+            milestone = milestone.reshape(tensordict.batch_size)
+        return milestone.reshape(*milestone.shape, *([1] * trailing))
+
+    @property
+    def _alpha(self) -> Tensor:
+        if self.min_log_alpha is not None or self.max_log_alpha is not None:
+            self.log_alpha.data.clamp_(self.min_log_alpha, self.max_log_alpha)
+        with torch.no_grad():
+            alpha = self.log_alpha.exp()
+        if self._alpha_index is not None:
+            alpha = alpha[self._alpha_index]
+        return alpha
+
+    def _alpha_loss(self, log_prob: Tensor) -> Tensor:
+        if self.target_entropy is None:
+            return torch.zeros_like(log_prob)
+        log_alpha = self.log_alpha
+        if self._alpha_index is not None:
+            log_alpha = log_alpha[self._alpha_index]
+        return -log_alpha * (log_prob + self.target_entropy)
+
+    # -- losses ----------------------------------------------------------------------------
+    def qvalue_loss(
+        self, observation: TensorDictBase, target: Tensor, tensordict: TensorDictBase
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Critic loss on M encoded copies ``observation`` ``[M, B]`` against ``target`` ``[B]``.
+
+        Summed over critics, averaged over the M copies, then reduced over the batch.
+        """
+        weights = self._maybe_get_priority_weight(tensordict)
+        td_q = self._vmap_qnetworkN0(
+            observation.select(*self.qvalue_network.in_keys, strict=False),
+            self.qvalue_network_params,
+        )
+        pred = td_q.get(self.tensor_keys.state_action_value).squeeze(-1)  # [2, M, B]
+        loss = distance_loss(pred, target.expand_as(pred), loss_function=self.loss_function)
+        loss = loss.sum(0).mean(0)  # [B]
+        loss = self._reduce_loss(loss, tensordict=tensordict, weights=weights)
+        td_error = (pred - target).detach().abs().max(0)[0].mean(0)
+        return loss, {"td_error": td_error}
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Losses ``loss_qvalue``, ``loss_actor``, ``loss_alpha`` and logs ``alpha``, ``entropy``.
+
+        Writes the TD error (batch shape) to ``tensordict[priority]`` for prioritised replay.
+        """
+        if tensordict.ndim != 1:
+            # Replay-buffer batches are flat; keep the [M, B] / [L, B] bookkeeping simple.
+            tensordict = tensordict.reshape(-1)
+        num = self.num_augmentations
+        target = self.compute_target(tensordict)
+
+        obs = self.augment(self._observation(tensordict), num)
+        action = tensordict.get(self.tensor_keys.action)
+        obs.set(self.tensor_keys.action, action.expand(num, *action.shape))
+        obs = self.encode(obs)  # features with gradient into the encoder (critic loss only)
+        loss_qvalue, metadata = self.qvalue_loss(obs, target, tensordict)
+
+        # The actor and temperature see the same M copies, flattened, with detached features.
+        actor_td = obs.exclude(self.tensor_keys.action).detach().reshape(-1)
+        weights = self._maybe_get_priority_weight(tensordict)
+        if weights is not None:
+            actor_td.set(self.tensor_keys.priority_weight, weights.repeat(num))
+        self._alpha_index = self._milestone_index(actor_td)
+        try:
+            loss_actor, metadata_actor = self.actor_loss(actor_td)
+            log_prob = metadata_actor["log_prob"]
+            loss_alpha = self._alpha_loss(log_prob)
+            loss_alpha = self._reduce_loss(
+                loss_alpha,
+                tensordict=actor_td,
+                weights=actor_td.get(self.tensor_keys.priority_weight, None),
+            )
+            alpha = self._alpha.mean()
+        finally:
+            self._alpha_index = None
+        if self.reduction == "sum":
+            # a sum over M * B rows: divide by M so that both losses are sums over B
+            loss_actor = loss_actor / num
+            loss_alpha = loss_alpha / num
+
+        tensordict.set(self.tensor_keys.priority, metadata["td_error"])
+        out = TensorDict(
+            {
+                "loss_actor": loss_actor,
+                "loss_qvalue": loss_qvalue,
+                "loss_alpha": loss_alpha,
+                "alpha": alpha,
+                "entropy": -log_prob.mean(),
+            },
+            batch_size=[],
+        )
+        self._clear_weakrefs(
+            tensordict,
+            out,
+            "actor_network_params",
+            "qvalue_network_params",
+            "target_actor_network_params",
+            "target_qvalue_network_params",
+        )
+        return out
+
+    @property
+    def out_keys(self):
+        return ["loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"]
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values

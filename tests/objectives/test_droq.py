@@ -1,0 +1,317 @@
+"""DroQLoss: keys, gradient routing, target updates, equivalence with SACLoss, dropout, K heads."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.data import Bounded
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from avail_torchrl.modules.actor_critic import make_droq_networks
+from avail_torchrl.objectives.droq import DroQLoss
+
+try:  # shared test helpers (engineer VICE)
+    from tests.toy_envs import toy_transitions
+except ImportError:  # pragma: no cover
+    from toy_envs import toy_transitions
+
+B = 16
+SPEC = Bounded(-1.0, 1.0, (2,))
+
+
+def make_nets(pixels=True, num_milestones=None, dropout=0.01, layer_norm=True):
+    return make_droq_networks(
+        SPEC,
+        pixel_keys=("cam0", "cam1") if pixels else (),
+        image_size=16,
+        state_dim=4,
+        feature_dim=8,
+        num_cells=(32, 32),
+        dropout=dropout,
+        layer_norm=layer_norm,
+        num_milestones=num_milestones,
+    )
+
+
+def make_loss(pixels=True, num_milestones=None, dropout=0.01, layer_norm=True, **kwargs):
+    torch.manual_seed(0)
+    nets = make_nets(pixels, num_milestones, dropout, layer_norm)
+    loss = DroQLoss(
+        nets.actor,
+        nets.qvalue,
+        nets.encoder,
+        num_milestones=num_milestones,
+        **kwargs,
+    )
+    loss.make_value_estimator(gamma=0.99)
+    return loss, nets
+
+
+def batch(num_milestones=1, seed=0):
+    td = toy_transitions(B, num_milestones=num_milestones, image_size=16, state_dim=4, seed=seed)
+    td["next", "reward"] = torch.randn(B, 1, generator=torch.Generator().manual_seed(seed))
+    return td
+
+
+def grads(params):
+    """Gradient norm per parameter (None where no gradient reached it)."""
+    return [None if p.grad is None else p.grad.norm().item() for p in params]
+
+
+def reached(params) -> bool:
+    return any(g is not None and g > 0 for g in grads(params))
+
+
+def head_params(params, z: int) -> list:
+    """Parameters of MilestoneMLP head ``z`` inside a loss's functional parameters."""
+    out = []
+    for key, value in params.items(True, True):
+        if "heads" in key and key[key.index("heads") + 1] == str(z):
+            out.append(value)
+    return out
+
+
+def untouched(params) -> bool:
+    return all(g is None or g == 0 for g in grads(params))
+
+
+@pytest.mark.parametrize("pixels", [True, False])
+@pytest.mark.parametrize("num_milestones", [None, 3])
+def test_loss_keys_and_shapes(pixels, num_milestones):
+    loss, _ = make_loss(pixels, num_milestones)
+    td = batch(num_milestones or 1)
+    out = loss(td)
+    assert set(out.keys()) == set(loss.out_keys)
+    for key in loss.out_keys:
+        assert out[key].shape == () and torch.isfinite(out[key])
+    assert td["td_error"].shape == (B,)  # priority for prioritised replay
+    expected = {"action", ("next", "reward"), ("next", "done"), ("next", "terminated")}
+    expected |= {"state", ("next", "state")}
+    if pixels:
+        expected |= {"cam0", "cam1", ("next", "cam0"), ("next", "cam1")}
+    if num_milestones:
+        expected.add("milestone")
+    assert set(loss.in_keys) == expected
+    if not pixels:  # no images: nothing to shift, so one copy
+        assert loss.num_augmentations == loss.num_target_augmentations == 1
+
+
+def test_gradients_reach_only_where_they_should():
+    loss, nets = make_loss(pixels=True)
+    actor = list(loss.actor_network_params.values(True, True))
+    critic = list(loss.qvalue_network_params.values(True, True))
+    encoder = list(nets.encoder.parameters())
+    td = batch()
+
+    out = loss(td)
+    out["loss_qvalue"].backward()
+    assert reached(critic) and reached(encoder)
+    assert untouched(actor) and loss.log_alpha.grad is None
+    loss.zero_grad(set_to_none=True)
+    nets.encoder.zero_grad(set_to_none=True)
+
+    out = loss(td)
+    out["loss_actor"].backward()
+    assert reached(actor)
+    # the actor reads detached features and detached critic parameters
+    assert untouched(encoder) and untouched(critic) and loss.log_alpha.grad is None
+    loss.zero_grad(set_to_none=True)
+
+    out = loss(td)
+    out["loss_alpha"].backward()
+    assert loss.log_alpha.grad is not None and loss.log_alpha.grad.abs() > 0
+    assert untouched(actor) and untouched(critic) and untouched(encoder)
+
+
+def test_encoder_is_shared_with_the_policy_and_not_copied():
+    loss, nets = make_loss(pixels=True)
+    loss_params = {id(p) for p in loss.parameters()}
+    assert all(id(p) in loss_params for p in nets.encoder.parameters())
+    assert all(id(p) in loss_params for p in nets.policy.parameters())
+    assert not hasattr(loss, "target_encoder_network_params")
+
+
+def test_target_params_move_only_through_soft_update():
+    loss, nets = make_loss(pixels=True)
+    tau = 0.005
+    updater = SoftUpdate(loss, tau=tau)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    target0 = loss.target_qvalue_network_params.clone()
+    online0 = loss.qvalue_network_params.clone()
+    out = loss(batch())
+    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    opt.step()
+    # the optimiser moved the critics but not their targets
+    assert not (loss.qvalue_network_params == online0).all()
+    assert (loss.target_qvalue_network_params == target0).all()
+    updater.step()
+    expected = target0.apply(
+        lambda t, o: (1 - tau) * t + tau * o, loss.qvalue_network_params.detach()
+    )
+    for key, value in expected.items(True, True):
+        torch.testing.assert_close(loss.target_qvalue_network_params.get(key), value)
+
+
+def _sac_twin(loss: DroQLoss, nets) -> SACLoss:
+    """TorchRL's SACLoss on the same actor and the same critic parameters."""
+    sac = SACLoss(nets.actor, nets.qvalue, loss_function="l2")
+    sac.make_value_estimator(gamma=0.99)
+    sac.qvalue_network_params.data.copy_(loss.qvalue_network_params.data)
+    sac.target_qvalue_network_params.data.copy_(loss.target_qvalue_network_params.data)
+    return sac
+
+
+def test_state_only_without_dropout_equals_sacloss():
+    loss, nets = make_loss(pixels=False, dropout=0.0, layer_norm=False)
+    sac = _sac_twin(loss, nets)
+    td = batch()
+    torch.manual_seed(1)
+    target = loss.compute_target(td)
+    torch.manual_seed(1)
+    target_sac = sac._compute_target_v2(td.clone())
+    torch.testing.assert_close(target, target_sac)
+    # the whole loss too (same sampling order: next action, then the actor's action)
+    torch.manual_seed(2)
+    out = loss(td.clone())
+    torch.manual_seed(2)
+    out_sac = sac(td.clone())
+    for key in ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy"):
+        torch.testing.assert_close(out[key], out_sac[key])
+
+
+def test_pixels_m_l_one_without_dropout_target_equals_sacloss_on_features():
+    loss, nets = make_loss(
+        pixels=True, dropout=0.0, layer_norm=False, num_augmentations=1,
+        num_target_augmentations=1, pad=0,
+    )  # fmt: skip
+    sac = _sac_twin(loss, nets)
+    td = batch()
+    with torch.no_grad():  # SACLoss on precomputed features of s and s'
+        feats = td.clone()
+        nets.encoder(feats)
+        nets.encoder(feats["next"])
+    torch.manual_seed(3)
+    target = loss.compute_target(td)
+    torch.manual_seed(3)
+    torch.testing.assert_close(target, sac._compute_target_v2(feats))
+    # with shifts on (pad 4) the target changes: the augmentation is really applied
+    loss.pad = 4
+    torch.manual_seed(3)
+    assert not torch.allclose(loss.compute_target(td), target)
+
+
+def test_dropout_differs_across_the_two_critics():
+    loss, _ = make_loss(pixels=False, dropout=0.5)
+    params = loss.qvalue_network_params
+    with torch.no_grad():  # make critic 1 an exact copy of critic 0
+        params.data[1].copy_(params.data[0])
+    td = batch()
+    td_in = td.select("state", "action")
+
+    def q_values():
+        out = loss._vmap_qnetworkN0(td_in.clone(), params)
+        return out["state_action_value"]
+
+    q = q_values()
+    assert q.shape == (2, B, 1)
+    # same weights, same input: only independent dropout masks can make them differ
+    assert not torch.allclose(q[0], q[1])
+    loss.eval()  # no dropout (DroQLoss forwards eval() to its critics): identical critics agree
+    q = q_values()
+    torch.testing.assert_close(q[0], q[1])
+    loss.train()
+    assert not torch.allclose(*q_values().unbind(0))
+
+
+def test_dropout_is_active_in_targets():
+    loss, _ = make_loss(pixels=False, dropout=0.5)
+    td = batch()
+    torch.manual_seed(4)
+    a = loss.compute_target(td)
+    torch.manual_seed(5)
+    b = loss.compute_target(td)
+    assert not torch.allclose(a, b)
+
+
+def test_m_and_l_shifted_copies_reach_the_encoder():
+    loss, nets = make_loss(pixels=True, num_augmentations=3, num_target_augmentations=2)
+    seen = []
+    hook = nets.encoder.module.register_forward_hook(lambda m, inp, out: seen.append(inp[0]))
+    try:
+        loss(batch())
+    finally:
+        hook.remove()
+    # target first (L copies of s'), then M copies of s, each [copies, B, H, W, 3]
+    assert [tuple(x.shape[:2]) for x in seen] == [(2, B), (3, B)]
+    for cams in seen:
+        assert not torch.equal(cams[0], cams[1])  # independently shifted copies
+
+
+@pytest.mark.parametrize("pixels", [True, False])
+def test_k_head_routing_updates_only_the_batch_milestone(pixels):
+    k = 3
+    loss, nets = make_loss(pixels=pixels, num_milestones=k)
+    td = batch(k)
+    td["milestone"] = torch.full((B,), 1)
+    td["next", "milestone"] = torch.full((B,), 2)  # ignored: the root milestone acted
+    out = loss(td)
+    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    g = loss.log_alpha.grad.clone()
+    for params in (loss.actor_network_params, loss.qvalue_network_params):
+        for z in range(k):
+            head = head_params(params, z)
+            assert head, "no head parameters found"
+            if z == 1:
+                assert reached(head), f"head {z} got no gradient"
+            else:
+                assert untouched(head), f"head {z} got a gradient"
+    # the target bootstraps with the heads of the milestone that acted, not next's
+    torch.manual_seed(6)
+    target = loss.compute_target(td)
+    td["next", "milestone"] = torch.full((B,), 0)
+    torch.manual_seed(6)
+    torch.testing.assert_close(loss.compute_target(td), target)
+    td["milestone"] = torch.full((B,), 0)
+    torch.manual_seed(6)
+    assert not torch.allclose(loss.compute_target(td), target)
+    assert g.shape == (k,) and g[1] != 0 and g[0] == 0 and g[2] == 0
+    if pixels:  # the shared encoder learns from every milestone's critic
+        assert reached(nets.encoder.parameters())
+
+
+def test_k_head_mixed_batch_and_per_milestone_temperature():
+    k = 3
+    loss, _ = make_loss(pixels=False, num_milestones=k)
+    opt = torch.optim.Adam([loss.log_alpha], lr=0.1)
+    td = batch(k)
+    td["milestone"] = torch.tensor([0, 2] * (B // 2))
+    out = loss(td)
+    out["loss_alpha"].backward()
+    opt.step()
+    alpha = loss.log_alpha.detach()
+    assert alpha[1] == 0.0 and alpha[0] != 0.0 and alpha[2] != 0.0
+    # the reported alpha is the mean temperature of the rows' milestones
+    out = loss(td)
+    torch.testing.assert_close(out["alpha"], alpha[[0, 2]].exp().mean())
+
+
+def test_unsupported_reduction_raises():
+    nets = make_nets(pixels=False)
+    with pytest.raises(ValueError):
+        DroQLoss(nets.actor, nets.qvalue, reduction="none")
+
+
+def test_training_reduces_the_critic_loss_on_a_fixed_batch():
+    loss, _ = make_loss(pixels=True)
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    updater = SoftUpdate(loss, tau=0.005)
+    td = batch()
+    first = None
+    for _ in range(30):
+        out = loss(td.clone())
+        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        opt.step()
+        opt.zero_grad()
+        updater.step()
+        first = first if first is not None else out["loss_qvalue"].item()
+    assert out["loss_qvalue"].item() < first
