@@ -11,6 +11,13 @@ writes the set with :func:`avail_torchrl.milestones.format.write_milestone_set`.
 It also writes the paper's "next milestone labels": random settled states, each labelled
 with the milestone the oracle task graph (appendix, "Valve3 Task Graph") would practise
 from it.
+
+The set is kept consistent with that oracle, the paper's reference for the learned graph:
+every example satisfies its phase's ground-truth success predicate *and* the oracle's
+choice at the example's state equals the example's graph label (its ``next`` milestone in
+:data:`VALVE_GRAPH`); poses that fail either are rejected and resampled. Hence reach
+examples have the valve off-centre (the oracle practises reposition there) and
+reposition examples have it centred (the oracle practises pickup).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import numpy as np
 
 from avail_torchrl.envs._valve_base import (
     HUB_HALF_HEIGHT,
+    ORACLE_CENTERED,
     TETHER_LENGTH,
     VALVE_MILESTONES,
     VALVE_REST_Z,
@@ -42,19 +50,28 @@ __all__ = [
     "pose_reach",
     "pose_reposition",
     "sample_states",
+    "graph_label",
 ]
 
-#: The Valve3 milestone graph: reach -> reposition -> pickup -> reach, T = 100 (appendix).
+#: The Valve3 milestone graph: reach -> reposition -> pickup -> pickup, T = 100 (appendix).
+#: The edges follow the appendix's oracle task graph: while the valve is centred the
+#: oracle keeps practising pickup, so pickup's next milestone is pickup (a self-loop, not
+#: a sink: every milestone names a next one).
 VALVE_GRAPH = MilestoneGraph(
     (
         Milestone("reach", "reposition", 100),
         Milestone("reposition", "pickup", 100),
-        Milestone("pickup", "reach", 100),
+        Milestone("pickup", "pickup", 100),
     )
 )
 
 # Largest valve distance from the anchor used when posing (inside the 0.15 m tether).
 _MAX_R = TETHER_LENGTH - 0.008
+# Reach examples keep the valve this far from the centre: the oracle's "centred" test is
+# < 0.1 m (ORACLE_CENTERED); the margin keeps settled poses on the reposition side of it.
+_OFF_CENTRE_R = ORACLE_CENTERED + 0.006
+# Reposition examples keep the valve within this radius (inside the 0.1 m predicate).
+_CENTRE_R = ORACLE_CENTERED - 0.01
 
 
 def _clear(env: ValveEnvBase) -> None:
@@ -70,10 +87,15 @@ def _hand_yaw(rng: np.random.Generator) -> float:
     return float(rng.uniform(-0.6, 0.6))
 
 
-def _grasp(env: ValveEnvBase, valve_pos: np.ndarray, rng: np.random.Generator) -> None:
-    """Pose a closed grasp of the hub at ``valve_pos``, held weightless while it closes."""
+def _grasp(
+    env: ValveEnvBase,
+    valve_pos: np.ndarray,
+    rng: np.random.Generator,
+    closure: float = 1.0,
+) -> None:
+    """Pose a grasp of the hub at ``valve_pos``, held weightless while it closes."""
     env.set_valve_pose(valve_pos, _yaw(rng))
-    env.pose_robot(valve_pos + [0.0, 0.0, env.grasp_height], closure=1.0, yaw=_hand_yaw(rng))
+    env.pose_robot(valve_pos + [0.0, 0.0, env.grasp_height], closure=closure, yaw=_hand_yaw(rng))
     env.set_valve_gravity(False)
     mujoco.mj_forward(env.model, env.data)
     env.settle(1)
@@ -81,32 +103,59 @@ def _grasp(env: ValveEnvBase, valve_pos: np.ndarray, rng: np.random.Generator) -
     env.settle(2)
 
 
-def pose_reach(env: ValveEnvBase, rng: np.random.Generator) -> str:
-    """The hand over the valve, the valve anywhere in the tethered range (reach succeeds)."""
-    _clear(env)
-    xy = env.sample_valve_xy(rng, (0.0, _MAX_R))
-    valve = np.array([xy[0], xy[1], VALVE_REST_Z])
+def _hover(env: ValveEnvBase, valve: np.ndarray, hand: np.ndarray, closure: float, rng) -> None:
+    """The valve at rest at ``valve``, the hand posed at ``hand`` (no grasp), settled."""
     env.set_valve_pose(valve, _yaw(rng))
-    offset = np.array([*rng.uniform(-0.04, 0.04, 2), rng.uniform(env.grasp_height + 0.005, 0.085)])
-    env.pose_robot(valve + offset, closure=float(rng.uniform(0.0, 0.3)), yaw=_hand_yaw(rng))
+    env.pose_robot(hand, closure=closure, yaw=_hand_yaw(rng))
     mujoco.mj_forward(env.model, env.data)
     env.settle(2)
+
+
+def pose_reach(env: ValveEnvBase, rng: np.random.Generator) -> str:
+    """The hand at the valve, the valve off-centre (reach succeeds, oracle: reposition).
+
+    The valve lies anywhere in the tethered range at least ``_OFF_CENTRE_R`` from the
+    centre. The reach predicate (hand within 0.1 m of the valve) holds whatever the
+    fingers do, so the fingers range from open to closed: a third of the poses grasp the
+    hub (some lifting it by up to 3 cm, as far as the tether lets it), the rest hover with
+    any closure.
+    """
+    _clear(env)
+    xy = env.sample_valve_xy(rng, (_OFF_CENTRE_R, _MAX_R))
+    valve = np.array([xy[0], xy[1], VALVE_REST_Z])
+    u = rng.uniform()
+    if u < 1 / 3:
+        if u < 1 / 6:  # slightly lifted, as far as the tether allows
+            top = np.sqrt(max(_MAX_R**2 - xy @ xy, 0.0))
+            valve[2] = rng.uniform(VALVE_REST_Z, max(VALVE_REST_Z, min(top, VALVE_REST_Z + 0.03)))
+        _grasp(env, valve, rng, closure=float(rng.uniform(0.6, 1.0)))
+    else:
+        offset = np.array(
+            [*rng.uniform(-0.04, 0.04, 2), rng.uniform(env.grasp_height + 0.005, 0.085)]
+        )
+        _hover(env, valve, valve + offset, float(rng.uniform(0.0, 1.0)), rng)
     return "reach"
 
 
 def pose_reposition(env: ValveEnvBase, rng: np.random.Generator) -> str:
-    """The valve dragged near the arena centre, on the table, the hand holding or over it."""
+    """The valve centred on the table, the hand anywhere (reposition succeeds, oracle: pickup).
+
+    The reposition predicate reads only the valve (within 0.1 m of the centre in the
+    plane), so the hand ranges over the workspace: holding the hub (30 %), over the valve
+    (30 %) or anywhere (40 %), with any finger closure.
+    """
     _clear(env)
-    xy = env.sample_valve_xy(rng, (0.0, 0.08))
+    xy = env.sample_valve_xy(rng, (0.0, _CENTRE_R))
     valve = np.array([xy[0], xy[1], VALVE_REST_Z])
-    if rng.uniform() < 0.7:
-        _grasp(env, valve, rng)
+    u = rng.uniform()
+    if u < 0.3:
+        _grasp(env, valve, rng, closure=float(rng.uniform(0.6, 1.0)))
+        return "reposition"
+    if u < 0.6:
+        hand = valve + [*rng.uniform(-0.06, 0.06, 2), env.grasp_height + rng.uniform(0.01, 0.08)]
     else:
-        env.set_valve_pose(valve, _yaw(rng))
-        up = np.array([*rng.uniform(-0.02, 0.02, 2), env.grasp_height + rng.uniform(0.01, 0.05)])
-        env.pose_robot(valve + up, closure=0.0, yaw=_hand_yaw(rng))
-        mujoco.mj_forward(env.model, env.data)
-        env.settle(2)
+        hand = np.array([*rng.uniform(-0.22, 0.22, 2), rng.uniform(0.06, 0.3)])
+    _hover(env, valve, hand, float(rng.uniform(0.0, 1.0)), rng)
     return "reposition"
 
 
@@ -148,14 +197,33 @@ POSERS: dict[str, Callable[[ValveEnvBase, np.random.Generator], str]] = {
 }
 
 
+def graph_label(name: str) -> int:
+    """Index (in :data:`VALVE_MILESTONES`) of milestone ``name``'s next one in :data:`VALVE_GRAPH`.
+
+    Example:
+        >>> [graph_label(z) for z in ("reach", "reposition", "pickup")]
+        [1, 2, 2]
+    """
+    return VALVE_MILESTONES.index(VALVE_GRAPH.milestones[VALVE_GRAPH.index(name)].next)
+
+
+# Largest valve speed (m/s) of a settled reposition example.
+_SETTLED_SPEED = 0.05
+
+
 def _accept(name: str, info: dict[str, Any], env: ValveEnvBase) -> bool:
-    if name == "reach":
-        return info["success_reach"]
+    """Phase predicate and oracle consistency (the oracle's choice is the graph label)."""
+    if name == "random":
+        return True
+    if not info[f"success_{name}"] or int(info["oracle_milestone"]) != graph_label(name):
+        return False
     if name == "reposition":
-        # on the table, so that reposition examples are not pickup examples
-        return info["success_reposition"] and env.object_pos[2] < VALVE_REST_Z + HUB_HALF_HEIGHT
-    if name == "pickup":
-        return info["success_pickup"]
+        # on the table and at rest, so that reposition examples are not pickup examples
+        v = env.data.qvel[env._valve_vadr : env._valve_vadr + 3]
+        return (
+            env.object_pos[2] < VALVE_REST_Z + HUB_HALF_HEIGHT
+            and float(np.linalg.norm(v)) < _SETTLED_SPEED
+        )
     return True
 
 
@@ -167,6 +235,9 @@ def sample_states(
     max_tries: int | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """``n`` settled states of milestone ``name`` (or ``"random"``) that pass its predicate.
+
+    A milestone's states also have the oracle's choice equal to their graph label
+    (:func:`graph_label`); poses that fail are resampled.
 
     Args:
         env: a ``ValvePickup*`` env (wrappers are unwrapped; it must have been reset).
@@ -223,7 +294,7 @@ def capture_from_env(
     """Sample a milestone set of a tethered-valve env and write it.
 
     Writes ``n`` examples per milestone of :data:`VALVE_GRAPH` (reach -> reposition ->
-    pickup -> reach, horizon 100; appendix: 300 per phase), each with both cameras and the
+    pickup -> pickup, horizon 100; appendix: 300 per phase), each with both cameras and the
     env's ``state``, plus ``n_labelled`` random settled states grouped by the oracle task
     graph's milestone (the task predictor's extra "next milestone" labels).
 

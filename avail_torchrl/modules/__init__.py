@@ -1,1 +1,45 @@
-"""avail_torchrl.modules."""
+"""Networks of AVAIL: pixel encoder, K-head MLPs, success classifiers, task predictors, DroQ."""
+
+from avail_torchrl.modules.actor_critic import (
+    DroQNetworks,
+    ObservationEncoder,
+    make_actor_head,
+    make_droq_networks,
+    make_encoder,
+    make_qvalue_head,
+)
+from avail_torchrl.modules.classifiers import SuccessClassifierNet, SuccessClassifiers
+from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
+from avail_torchrl.modules.multihead import (
+    MilestoneMLP,
+    make_milestone_actor,
+    make_milestone_qvalue,
+)
+from avail_torchrl.modules.task_predictors import (
+    LearnedTaskPredictor,
+    NaiveTaskPredictor,
+    OracleTaskPredictor,
+    TaskPredictor,
+    make_task_predictor,
+)
+
+__all__ = [
+    "DroQNetworks",
+    "LearnedTaskPredictor",
+    "MilestoneMLP",
+    "NaiveTaskPredictor",
+    "ObservationEncoder",
+    "OracleTaskPredictor",
+    "PixelEncoder",
+    "SuccessClassifierNet",
+    "SuccessClassifiers",
+    "TaskPredictor",
+    "make_actor_head",
+    "make_droq_networks",
+    "make_encoder",
+    "make_milestone_actor",
+    "make_milestone_qvalue",
+    "make_qvalue_head",
+    "make_task_predictor",
+    "stack_cameras",
+]

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -44,7 +45,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs import Transform
 
-from avail_torchrl.modules.task_predictors import TaskPredictor
+if TYPE_CHECKING:  # the predictors import the transforms package (random shift)
+    from avail_torchrl.modules.task_predictors import TaskPredictor
 
 __all__ = ["TaskSwitch"]
 

@@ -61,15 +61,52 @@ def test_reset_free_wrapper_on_an_episodic_valve_env():
 def test_reach_examples_are_diverse():
     env = gym.make(LITE, pixels=False)
     env.reset(seed=0)
-    _, info = sampler.sample_states(env, "reach", 30, np.random.default_rng(0))
+    obs, info = sampler.sample_states(env, "reach", 30, np.random.default_rng(0))
     r = np.linalg.norm(info["object_pos"][:, :2], axis=1)
     assert info["success_reach"].all()
-    assert r.max() > 0.11 and r.min() < 0.06  # anywhere in the tethered range
-    assert r.max() < 0.15
+    # off-centre (the oracle practises reposition there), anywhere out to the tether
+    assert r.min() >= 0.1 and r.max() > 0.13 and r.max() < 0.15
+    # fingers from open to closed (the reach predicate holds while grasping too);
+    # Lite state[3] is a finger's qpos, travel 5 cm
+    closure = obs["state"][:, 3] / 0.05
+    assert (closure < 0.3).sum() >= 3 and (closure > 0.6).sum() >= 3
+    # some grasps lift the valve off the table a little
+    assert (info["object_pos"][:, 2] > 0.035).any()
     # pickup examples are lifted and held; reposition examples lie on the table
     _, up = sampler.sample_states(env, "pickup", 5, np.random.default_rng(1))
     _, down = sampler.sample_states(env, "reposition", 5, np.random.default_rng(1))
     assert (up["object_pos"][:, 2] > 0.1).all() and (down["object_pos"][:, 2] < 0.06).all()
+
+
+def test_reposition_examples_have_the_hand_anywhere():
+    env = gym.make(LITE, pixels=False)
+    env.reset(seed=0)
+    obs, info = sampler.sample_states(env, "reposition", 30, np.random.default_rng(3))
+    r = np.linalg.norm(info["object_pos"][:, :2], axis=1)
+    assert r.max() < 0.1 and (info["object_pos"][:, 2] < 0.06).all()  # centred, on the table
+    hand_d = np.linalg.norm(info["hand_pos"] - info["object_pos"], axis=1)
+    assert (hand_d < 0.1).sum() >= 5 and (hand_d > 0.15).sum() >= 5  # near and away
+    closure = obs["state"][:, 3] / 0.05
+    assert (closure < 0.3).sum() >= 3 and (closure > 0.6).sum() >= 3
+
+
+@pytest.mark.parametrize("env_id", [LITE, FULL])
+def test_every_example_is_consistent_with_the_oracle(env_id):
+    """Each example passes its predicate and the oracle's choice there is its graph label."""
+    assert [m.next for m in sampler.VALVE_GRAPH.milestones] == ["reposition", "pickup", "pickup"]
+    env = gym.make(env_id, pixels=False)
+    env.reset(seed=0)
+    n = 25 if env_id == LITE else 10
+    for name in VALVE_MILESTONES:
+        _, info = sampler.sample_states(env, name, n, np.random.default_rng(4))
+        label = VALVE_MILESTONES.index(
+            sampler.VALVE_GRAPH.milestones[sampler.VALVE_GRAPH.index(name)].next
+        )
+        assert sampler.graph_label(name) == label
+        assert info[f"success_{name}"].all(), name
+        oracle = valve_oracle_task(info["object_pos"], info["hand_pos"])
+        np.testing.assert_array_equal(oracle, label, err_msg=name)
+        np.testing.assert_array_equal(info["oracle_milestone"], label, err_msg=name)
 
 
 @pytest.mark.parametrize("env_id", [LITE, FULL])
@@ -78,7 +115,7 @@ def test_capture_from_env_loads(tmp_path, env_id):
     out = sampler.capture_from_env(env_id, tmp_path / "set", n=n, seed=0, n_labelled=12)
     ms = load_milestone_set(out)
     assert ms.graph.names == VALVE_MILESTONES
-    assert [m.next for m in ms.graph.milestones] == ["reposition", "pickup", "reach"]
+    assert [m.next for m in ms.graph.milestones] == ["reposition", "pickup", "pickup"]
     assert ms.graph.horizons.tolist() == [100, 100, 100]
     assert ms.cameras == ("cam0", "cam1")
     size = 48 if env_id == LITE else 84
@@ -87,6 +124,8 @@ def test_capture_from_env_loads(tmp_path, env_id):
     assert ms.counts() == {name: n for name in VALVE_MILESTONES}
     assert ms.labelled.numel() == 12
     assert (ms.examples["cam0"].float().std() > 10).item()
+    # stored labels: each example's next milestone is its graph edge (the oracle's choice)
+    assert ms.examples["next_milestone"].tolist() == [1] * n + [2] * n + [2] * n
     # positives of different milestones differ
     assert not torch.equal(ms.positives("reach")["cam0"], ms.positives("pickup")["cam0"][:n])
     with pytest.raises(FileExistsError):

@@ -12,10 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from avail_torchrl.modules.actor_critic import make_droq_networks
 from avail_torchrl.modules.multihead import MilestoneMLP
 
-try:  # shared test helpers (engineer VICE)
-    from tests.toy_envs import ToyPixelEnv
-except ImportError:  # pragma: no cover
-    from toy_envs import ToyPixelEnv
+from toy_envs import ToyPixelEnv
 
 SPEC = Bounded(-1.0, 1.0, (3,))
 

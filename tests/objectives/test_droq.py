@@ -10,10 +10,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from avail_torchrl.modules.actor_critic import make_droq_networks
 from avail_torchrl.objectives.droq import DroQLoss
 
-try:  # shared test helpers (engineer VICE)
-    from tests.toy_envs import toy_transitions
-except ImportError:  # pragma: no cover
-    from toy_envs import toy_transitions
+from toy_envs import toy_transitions
 
 B = 16
 SPEC = Bounded(-1.0, 1.0, (2,))

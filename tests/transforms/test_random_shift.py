@@ -14,10 +14,7 @@ from avail_torchrl.transforms.random_shift import (
     shift_images,
 )
 
-try:  # the shared contract checks (engineer VICE); importable as a package or from tests/
-    from tests.transforms.contract import TransformContract
-except ImportError:  # pragma: no cover - plain rootdir-less layout
-    from contract import TransformContract
+from contract import TransformContract
 
 
 def _reference_shift(img: torch.Tensor, dy: int, dx: int, pad: int) -> torch.Tensor:
