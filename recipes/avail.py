@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from utils import (  # noqa: E402
     CONFIG_DIR,
     check_config,
+    check_milestones_match_env,
     default_run_dir,
     make_buffers,
     make_collector,
@@ -111,6 +112,7 @@ def main(argv=None) -> Path:
 
     # -- before RL: the milestone set (validated) and the task predictor ------------------
     ms = make_milestone_set(cfg, run_dir)
+    check_milestones_match_env(cfg, ms)
     spec = make_method_spec(cfg, ms)
     predictor = make_predictor(cfg, ms, spec, run_dir)
 

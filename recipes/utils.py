@@ -126,6 +126,35 @@ def make_milestone_set(cfg: Config, run_dir: Path) -> MilestoneSet:
     return load_milestone_set(out)
 
 
+def check_milestones_match_env(cfg: Config, ms: MilestoneSet) -> None:
+    """Refuse a milestone set the env's observations cannot be compared with, before training."""
+    env = make_base_env(cfg)
+    obs = env.observation_spec
+    env.close()
+    cams = [k for k in ("cam0", "cam1") if cfg.env.pixels and k in obs]
+    state_dim = obs["state"].shape[-1] if "state" in obs else None
+    problems = []
+    for cam in cams:
+        if cam not in ms.cameras:
+            problems.append(f"the env's camera '{cam}' has no images in the set")
+    side = obs[cams[0]].shape[-2] if cams else None
+    if side is not None and ms.image_shape[0] != side:
+        problems.append(
+            f"images are {ms.image_shape[1]}x{ms.image_shape[0]}, the env's are {side}x{side} "
+            f"(env.image_size={cfg.env.image_size})"
+        )
+    if ms.state_dim is not None and state_dim is not None and ms.state_dim != state_dim:
+        problems.append(
+            f"states.npy holds {ms.state_dim}-D states, the env's state is {state_dim}-D "
+            "(env.privileged_state appends the valve pose: capture with "
+            "--env-arg privileged_state=true for state-only runs)"
+        )
+    if not cams and ms.state_dim is None:
+        problems.append("a state-only run (env.pixels=false) needs states.npy in the set")
+    if problems:
+        raise MilestoneSetError(ms.root, problems)
+
+
 @dataclass
 class MethodSpec:
     """What a method trains: its milestones, their positives and their reward sources."""
@@ -369,6 +398,7 @@ class SparseReward(Transform):
         super().__init__(in_keys=[("next", success_key)], out_keys=[("next", "reward")])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = tensordict.copy()  # do not write into the storage's own tensordict
         flag = tensordict.get(self.in_keys[0]).float()
         tensordict.set(self.out_keys[0], flag.reshape(*tensordict.batch_size, 1))
         return tensordict
@@ -390,9 +420,9 @@ def make_rnd(cfg: Config, env: TransformedEnv) -> RNDParts:
         return nn.Sequential(nn.Linear(state_dim, 256), nn.ReLU(), nn.Linear(256, dim))
 
     target, predictor = net(), net()
-    transform = RNDTransform(
-        target, predictor, in_keys=[("next", "state")], out_keys=[("next", "reward")]
-    )
+    # keys relative to "next": the transform is applied to sampled transitions (_SharedRND)
+    transform = RNDTransform(target, predictor, in_keys=["state"], out_keys=["reward"])
+    transform._maybe_init_rms(torch.zeros(state_dim))  # share the running stats with the loss
     loss = RNDLoss(predictor, target, obs_rms=transform.obs_rms)
     loss.set_keys(observation=("next", "state"))
     return RNDParts(transform, loss, torch.optim.Adam(predictor.parameters(), lr=cfg.r3l.rnd_lr))
@@ -414,14 +444,21 @@ def reward_transform(
 
 
 class _SharedRND(Transform):
-    """Applies an ``RNDTransform`` that already has a parent elsewhere (a buffer)."""
+    """R3L's novelty reward on sampled transitions, from TorchRL's env-side ``RNDTransform``.
+
+    The ``RNDTransform`` is held in a list (not a submodule): the replay buffer's
+    ``append_transform`` would set its parent and switch it to eval, freezing the running
+    observation statistics it shares with ``RNDLoss``.
+    """
 
     def __init__(self, rnd: RNDTransform) -> None:
         super().__init__()
-        self.rnd = [rnd]  # a list: not a submodule, so no second parent is set
+        self.rnd = [rnd]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.rnd[0]._call(tensordict)
+        tensordict = tensordict.copy()  # do not write into the storage's own tensordict
+        self.rnd[0]._step(tensordict, tensordict.get("next"))
+        return tensordict
 
 
 def make_buffers(

@@ -6,6 +6,8 @@ Examples::
     avail-milestones show my_task -o sheet.png
     avail-milestones capture --camera 0 --camera 1 --milestones reach,grasp,lift --out my_task
     avail-milestones capture --env avail_torchrl/ValvePickup-v0 --out valve_set --n 300
+    avail-milestones capture --env avail_torchrl/ValvePickupLite-v0 --out lite_set \\
+        --env-arg privileged_state=true     # states with the valve pose (state-only runs)
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+
+import yaml
 
 from avail_torchrl.milestones.format import MilestoneSet, MilestoneSetError, load_milestone_set
 
@@ -50,10 +54,25 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _capture(args: argparse.Namespace) -> int:
+    args.image_size_given = args.image_size is not None
+    if args.image_size is None:
+        args.image_size = 84
     if args.env:
         from avail_torchrl.envs.milestone_sampler import capture_from_env
 
-        out = capture_from_env(args.env, args.out, n=args.n, seed=args.seed)
+        kwargs = {}
+        for item in args.env_arg:
+            key, sep, value = item.partition("=")
+            if not sep:
+                print(
+                    f"avail-milestones capture: --env-arg {item!r} must be KEY=VALUE",
+                    file=sys.stderr,
+                )
+                return EXIT_INVALID
+            kwargs[key] = yaml.safe_load(value)
+        if args.image_size_given:
+            kwargs.setdefault("image_size", args.image_size)
+        out = capture_from_env(args.env, args.out, n=args.n, seed=args.seed, **kwargs)
         print(summary(load_milestone_set(out)))
         return 0
     if not args.camera:
@@ -95,9 +114,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--camera", action="append", default=[], help="device index or URL; repeat per camera"
     )
     p.add_argument("--milestones", help="comma-separated milestone names (camera capture)")
-    p.add_argument("--image-size", type=int, default=84)
+    p.add_argument(
+        "--image-size", type=int, default=None, help="image side (default 84; --env: the env's)"
+    )
     p.add_argument("--env", help="gymnasium id of a simulated task to sample milestones from")
     p.add_argument("--n", type=int, default=300, help="examples per milestone (--env)")
+    p.add_argument(
+        "--env-arg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keyword for the simulated env (--env), e.g. privileged_state=true; repeatable",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_capture)
     return parser

@@ -36,6 +36,7 @@ def milestones(tmp_path_factory):
     run(
         "-m", "avail_torchrl.milestones.cli", "capture", "--env",
         "avail_torchrl/ValvePickupLite-v0", "--out", out, "--n", 12,
+        "--env-arg", "privileged_state=true",
     )  # fmt: skip
     return out
 
@@ -102,6 +103,12 @@ def test_bad_milestone_set_refused_before_training(tmp_path, milestones):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
+def test_milestone_set_of_another_observation_refused(tmp_path, milestones):
+    res = run(*quick(tmp_path / "run", milestones, "env.privileged_state=false"), check=False)
+    assert res.returncode == 2
+    assert "states.npy holds 15-D states, the env's state is 8-D" in res.stderr
+
+
 def test_bad_override_refused(tmp_path, milestones):
     res = run(*quick(tmp_path / "run", milestones, "collector.total_frame=5"), check=False)
     assert res.returncode == 2 and "collector.total_frame" in res.stderr
@@ -114,7 +121,7 @@ def latest_state(run_dir):
 
 def test_sigkill_then_resume_keeps_buffers_counters_and_optimizers(tmp_path, milestones):
     run_dir = tmp_path / "killed"
-    args = quick(run_dir, milestones, "collector.total_frames=2000", "checkpoint.every=200",
+    args = quick(run_dir, milestones, "collector.total_frames=1200", "checkpoint.every=200",
                  "eval.at_end=false", "logger.wandb=disabled")  # fmt: skip
     proc = subprocess.Popen([sys.executable, *map(str, args)], env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
@@ -127,21 +134,22 @@ def test_sigkill_then_resume_keeps_buffers_counters_and_optimizers(tmp_path, mil
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     before = latest_state(run_dir)
-    assert 400 <= before["frames"] < 2000
+    assert 400 <= before["frames"] < 1200
     res = run(RECIPE, "--resume", run_dir, "logger.progress=false")
     after = latest_state(run_dir)
-    assert after["frames"] == 2000
+    assert after["frames"] == 1200
     assert after["updates"] > before["updates"]
     # optimizer state continued: Adam's step counter grew from the checkpoint's
-    step_before = before["optimizers"]["critic"]["state"][0]["step"]
-    step_after = after["optimizers"]["critic"]["state"][0]["step"]
-    assert step_after > step_before
+    def adam_steps(state):
+        return max(float(s["step"]) for s in state["optimizers"]["critic"]["state"].values())
+
+    assert adam_steps(after) > adam_steps(before) > 0
     # the buffers came back whole: one stored transition per checkpointed step
     resumed = next(line for line in res.stdout.splitlines() if line.startswith("resumed"))
     assert f"step {before['frames']}" in resumed
     assert f"{before['frames']} transitions" in resumed
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
-    assert cfg["collector"]["total_frames"] == 2000
+    assert cfg["collector"]["total_frames"] == 1200
 
 
 def test_evaluate_command_writes_table(tmp_path, milestones):
