@@ -139,6 +139,7 @@ def test_sigkill_then_resume_keeps_buffers_counters_and_optimizers(tmp_path, mil
     after = latest_state(run_dir)
     assert after["frames"] == 1200
     assert after["updates"] > before["updates"]
+
     # optimizer state continued: Adam's step counter grew from the checkpoint's
     def adam_steps(state):
         return max(float(s["step"]) for s in state["optimizers"]["critic"]["state"].values())
