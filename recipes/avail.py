@@ -296,6 +296,7 @@ def main(argv=None) -> Path:
         if frames // ckpt_every > prev // ckpt_every or frames >= total:
             with timeit("checkpoint"):
                 ckpt.save(frames, training_state(), {"buffers": buffers})
+                write_training_plots(run_dir, names)
         if frames >= total:
             break
     pbar.close()
