@@ -277,7 +277,7 @@ def main() -> None:
                 f"{label:<8}{name:<14}{r['n']:>6}{r['agreement']:>8.3f}"
                 f"{r['agreement_pickup_not_done']:>8.3f}{r['majority_baseline']:>10.3f}  {rec}"
             )
-    print("\n agree*: on states where the pickup has not succeeded (graph: pickup -> reach).")
+    print("\n agree*: on states where the pickup has not succeeded.")
     for label, res in results.items():
         print(
             f" {label}: training-label accuracy "

@@ -53,6 +53,7 @@ Writes ``bench/results/vice.json``; milestone sets are cached under ``--cache``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import time
@@ -247,11 +248,15 @@ def main(argv=None) -> dict:
     env_kwargs = {"image_size": args.image_size}
     t0 = time.time()
 
-    set_dir = args.cache / f"valve_{args.image_size}px_n{args.n}_s{args.seed}"
+    # the cache key includes the sampler's source, so a changed sampler never reuses old sets
+    import avail_torchrl.envs.milestone_sampler as sampler
+
+    version = hashlib.sha1(Path(sampler.__file__).read_bytes()).hexdigest()[:8]
+    set_dir = args.cache / f"valve_{args.image_size}px_n{args.n}_s{args.seed}_{version}"
     if not (set_dir / "graph.yaml").exists():
         capture_from_env(ENV_ID, set_dir, n=args.n, seed=args.seed, n_labelled=0, **env_kwargs)
     ms = load_milestone_set(set_dir)
-    held_dir = args.cache / f"valve_{args.image_size}px_n100_s{args.seed + 1}_heldout"
+    held_dir = args.cache / f"valve_{args.image_size}px_n100_s{args.seed + 1}_heldout_{version}"
     if not (held_dir / "graph.yaml").exists():
         capture_from_env(ENV_ID, held_dir, n=100, seed=args.seed + 1, n_labelled=0, **env_kwargs)
     heldout = load_milestone_set(held_dir)
