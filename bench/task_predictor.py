@@ -67,13 +67,13 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--env-id", default="avail_torchrl/ValvePickup-v0")
     p.add_argument("--n-examples", type=int, default=200, help="examples per milestone")
     p.add_argument("--n-labelled", type=int, default=1000, help="extra oracle-labelled states")
-    p.add_argument("--steps", type=int, default=600, help="training steps")
+    p.add_argument("--steps", type=int, default=1500, help="training steps")
     p.add_argument("--image-size", type=int, default=48, help="camera side (paper: 84)")
     p.add_argument(
         "--labels", choices=("set", "oracle", "both"), default="both", help="see module doc"
     )
     p.add_argument("--batch-size", type=int, default=64, help="paper: 256 (GPU)")
-    p.add_argument("--lr", type=float, default=1e-3, help="paper: 3e-4 (longer runs)")
+    p.add_argument("--lr", type=float, default=3e-4, help="paper: 3e-4 (1e-3 diverged for some inits)")
     p.add_argument("--no-state", action="store_true", help="images only")
     p.add_argument(
         "--augment", action="store_true", help="random shift + state noise (paper, classifiers)"
