@@ -23,14 +23,14 @@ Two label sources are compared on the same architecture (``--labels``):
   with the oracle's choice -- what the architecture reaches when the labels are
   consistent with the oracle.
 
-Where the graph and the oracle disagree by design: the graph says "after pickup, practise
-reach" (pickup examples are labelled ``reach``), while the oracle keeps choosing pickup
-while the valve is centred. The table therefore also reports agreement on the states
-where the pickup has not succeeded (``success_pickup`` false).
+The simulated set's graph (reach -> reposition -> pickup -> pickup) agrees with the
+oracle on every example; the table also reports agreement on the states where the pickup
+has not succeeded (``success_pickup`` false).
 
-Run: ``python bench/task_predictor.py`` (default: about 6-7 minutes on one CPU core, both
-label sources). CPU-budget deviations from the paper, all flags: 48 x 48 pixels (paper 84),
-batch 64 (paper 256), 600 steps at lr 1e-3 (paper lr 3e-4), no random-shift augmentation
+Run: ``python bench/task_predictor.py --labels set`` (about 9 minutes on one CPU core;
+``--labels both`` adds the oracle-labelled control). CPU-budget deviations from the paper,
+all flags: 48 x 48 pixels (paper 84), batch 64 (paper 256), 1500 steps at the paper's lr
+3e-4 (lr 1e-3 failed to fit for some initialisations), no random-shift augmentation
 (``--augment`` turns it on; it cost agreement in a short run, as absolute position in the
 frame is what the oracle thresholds).
 """
