@@ -73,7 +73,9 @@ def parse_args() -> argparse.Namespace:
         "--labels", choices=("set", "oracle", "both"), default="both", help="see module doc"
     )
     p.add_argument("--batch-size", type=int, default=64, help="paper: 256 (GPU)")
-    p.add_argument("--lr", type=float, default=3e-4, help="paper: 3e-4 (1e-3 diverged for some inits)")
+    p.add_argument(
+        "--lr", type=float, default=3e-4, help="paper: 3e-4 (1e-3 diverged for some inits)"
+    )
     p.add_argument("--no-state", action="store_true", help="images only")
     p.add_argument(
         "--augment", action="store_true", help="random shift + state noise (paper, classifiers)"
