@@ -35,13 +35,24 @@ def read_scalars(scalars_dir: str | os.PathLike) -> dict[str, tuple[np.ndarray, 
     return out
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the non-interactive Agg backend (no display here or on robots)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, out: str | os.PathLike, dpi: int = 110) -> Path:
+    """Save a figure as PNG (creating its folder) and close it."""
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    pyplot().close(fig)
+    return out
 
 
 def plot_curves(
@@ -53,7 +64,7 @@ def plot_curves(
     ylim: tuple[float, float] | None = (-0.02, 1.02),
 ) -> Path:
     """Plot named ``(steps, values)`` curves (optionally with a +-spread band) to a PNG."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     for name, (x, y) in curves.items():
         (line,) = ax.plot(x, y, label=name, lw=1.8)
@@ -70,12 +81,7 @@ def plot_curves(
     ax.set_title(title, fontsize=10)
     if curves:
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def write_video(frames: np.ndarray, path: str | os.PathLike, fps: int = 8) -> Path:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from avail_torchrl.milestones.format import MILESTONE_KEY, MilestoneSet
+from avail_torchrl.plotting import pyplot, save_figure
 
 
 def contact_sheet(
@@ -32,11 +33,7 @@ def contact_sheet(
     Returns:
         The path written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     rng = np.random.default_rng(seed)
     graph, cams = milestones.graph, milestones.cameras
     n_rows, n_cols = graph.num_milestones, len(cams) * samples
@@ -60,9 +57,4 @@ def contact_sheet(
             f"{z}: {m.name}\n{counts[m.name]} imgs\nnext: {m.next}\nT={m.horizon}", fontsize=7
         )
     fig.suptitle(f"{milestones.root.name}: {graph.num_milestones} milestones", fontsize=9)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=100)
