@@ -200,8 +200,9 @@ def main(argv=None) -> Path:
         if not ready:
             return {}
         vice.classifiers.train()
+        # raw rows: negatives need observations only, not B_z's recomputed VICE reward
         negatives = torch.cat(
-            [buffers.sample_milestone(z, cfg.vice.batch_size) for z in ready], 0
+            [buffers.sample_milestone(z, cfg.vice.batch_size, transform=False) for z in ready], 0
         ).to(device)
         out = vice.loss(negatives)
         vice.optimizer.zero_grad(set_to_none=True)
@@ -215,7 +216,8 @@ def main(argv=None) -> Path:
         out = {}
         for z in spec.vice_milestones:
             if buffers.ready(z, 2):
-                m = vice.loss(buffers.sample_milestone(z, cfg.vice.batch_size).to(device))
+                negatives = buffers.sample_milestone(z, cfg.vice.batch_size, transform=False)
+                m = vice.loss(negatives.to(device))
                 for k in ("accuracy_positive", "accuracy_negative", "mean_logit"):
                     out[f"vice/{k}_{names[z]}"] = float(m[k])
         return out
@@ -236,6 +238,8 @@ def main(argv=None) -> Path:
         int(cfg.eval.every),
     )
     window: dict[str, list[float]] = {}
+    droq_rate = [UpdateRate(cfg.droq.utd) for _ in names]
+    vice_rate = UpdateRate(cfg.vice.steps_per_iter)
     pbar = tqdm(
         total=total,
         initial=frames,
@@ -255,7 +259,7 @@ def main(argv=None) -> Path:
                 if n_z == 0 or not buffers.ready(z, cfg.buffer.batch_size):
                     continue
                 with timeit("update/droq"):
-                    for _ in range(int(cfg.droq.utd) * n_z):
+                    for _ in range(droq_rate[z].take(n_z)):
                         metrics.update({f"{k}_{names[z]}": v for k, v in update_policy(z).items()})
                         updates += 1
                 if spec.rewards[z] == "rnd":
@@ -264,7 +268,7 @@ def main(argv=None) -> Path:
                             metrics.update(update_rnd(z))
             if vice is not None:
                 with timeit("update/vice"):
-                    for _ in range(int(cfg.vice.steps_per_iter) * data.numel()):
+                    for _ in range(vice_rate.take(data.numel())):
                         metrics.update(update_classifiers())
         for k, v in metrics.items():
             window.setdefault(k, []).append(v)
@@ -308,6 +312,20 @@ def main(argv=None) -> Path:
         evaluate_run(run_dir)
     print(f"done: {run_dir} ({frames} steps)")
     return run_dir
+
+
+class UpdateRate:
+    """Updates owed at a rate per environment step that may be fractional (e.g. 0.5: one
+    classifier step every other environment step); the fraction carries over."""
+
+    def __init__(self, rate: float) -> None:
+        self.rate, self.credit = float(rate), 0.0
+
+    def take(self, steps: int) -> int:
+        self.credit += self.rate * steps
+        n = int(self.credit)
+        self.credit -= n
+        return n
 
 
 def save_policy_snapshot(run_dir: Path, frames: int, policy: torch.nn.Module) -> Path:

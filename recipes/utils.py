@@ -75,6 +75,8 @@ def default_run_dir(cfg: Config, profile: str) -> Path:
     name = f"{Path(str(profile)).stem}_{cfg.method}"
     if cfg.method == "avail":
         name += f"_{cfg.task_predictor.kind}"
+        if cfg.milestone_reward != "vice":
+            name += f"_{cfg.milestone_reward}"
     return Path("runs") / f"{name}_s{cfg.seed}"
 
 
@@ -83,6 +85,8 @@ def check_config(cfg: Config) -> None:
     problems = []
     if cfg.method not in METHODS:
         problems.append(f"method '{cfg.method}' is unknown (choose from {', '.join(METHODS)})")
+    if cfg.milestone_reward not in ("vice", "ground_truth"):
+        problems.append(f"milestone_reward '{cfg.milestone_reward}' is not vice or ground_truth")
     if cfg.task_predictor.kind not in ("learned", "naive", "oracle"):
         problems.append(f"task_predictor.kind '{cfg.task_predictor.kind}' is unknown")
     for key in ("total_frames", "frames_per_batch"):
@@ -151,6 +155,14 @@ def check_milestones_match_env(cfg: Config, ms: MilestoneSet) -> None:
         )
     if not cams and ms.state_dim is None:
         problems.append("a state-only run (env.pixels=false) needs states.npy in the set")
+    indices = cfg.milestones.state_indices
+    if indices is not None and ms.state_dim is not None:
+        bad = [i for i in indices if not 0 <= int(i) < ms.state_dim]
+        if bad:
+            problems.append(
+                f"milestones.state_indices {list(indices)} name entries {bad} outside the "
+                f"set's {ms.state_dim}-D states"
+            )
     if problems:
         raise MilestoneSetError(ms.root, problems)
 
@@ -188,10 +200,12 @@ def make_method_spec(cfg: Config, ms: MilestoneSet) -> MethodSpec:
     method = cfg.method
     if method == "avail":
         graph = ms.graph
+        # ablation: each milestone's ground-truth success flag instead of its classifier
+        true_reward = cfg.milestone_reward == "ground_truth"
         return MethodSpec(
             graph,
             ms.examples.clone(),
-            ["vice"] * graph.num_milestones,
+            [f"sparse:success_{n}" if true_reward else "vice" for n in graph.names],
             cfg.task_predictor.kind,
             [f"success_{n}" for n in graph.names],
         )
@@ -226,6 +240,8 @@ def make_predictor(cfg: Config, ms: MilestoneSet, spec: MethodSpec, run_dir: Pat
     """The task predictor p(z|s); the learned one is trained before RL and saved with the run."""
     if spec.predictor_kind == "learned":
         use_pixels = bool(cfg.env.pixels)
+        use_state = ms.state_dim and (cfg.vice.use_state or not use_pixels)
+        state_key = "state" if use_state else None
         return make_task_predictor(
             "learned",
             milestone_set=ms,
@@ -237,9 +253,8 @@ def make_predictor(cfg: Config, ms: MilestoneSet, spec: MethodSpec, run_dir: Pat
             ),
             sample=cfg.task_predictor.sample,
             cameras=ms.cameras if use_pixels else (),
-            state_key="state"
-            if (ms.state_dim and (cfg.vice.use_state or not use_pixels))
-            else None,
+            state_key=state_key,
+            state_indices=cfg.milestones.state_indices if state_key else None,
         )
     return make_task_predictor(spec.predictor_kind, num_milestones=spec.num_milestones)
 
@@ -379,6 +394,7 @@ def make_vice(cfg: Config, env: TransformedEnv, spec: MethodSpec, device) -> Vic
         image_size=cfg.env.image_size if cams else None,
         state_key="state" if use_state else None,
         state_dim=state_dim if use_state else None,
+        state_indices=cfg.milestones.state_indices if use_state else None,
         num_cells=cfg.vice.num_cells,
         dropout=cfg.vice.dropout,
     ).to(device)

@@ -135,6 +135,7 @@ class MilestoneReplayBuffers(ReplayBufferEnsemble):
         ]  # fmt: skip
         super().__init__(*buffers, routing_key=milestone_key, batch_size=batch_size)
         self.num_milestones = int(num_milestones)
+        self.default_batch_size = batch_size
         self.names = tuple(names) if names is not None else tuple(
             f"milestone_{z}" for z in range(num_milestones)
         )  # fmt: skip
@@ -165,9 +166,23 @@ class MilestoneReplayBuffers(ReplayBufferEnsemble):
         """The K member buffers, in milestone order."""
         return tuple(self._rbs)
 
-    def sample_milestone(self, milestone: int, batch_size: int | None = None) -> TensorDictBase:
-        """Sample B_z only (the paper's update of pi_z, Q_z)."""
-        return self._rbs[milestone].sample(batch_size)
+    def sample_milestone(
+        self, milestone: int, batch_size: int | None = None, *, transform: bool = True
+    ) -> TensorDictBase:
+        """Sample B_z only (the paper's update of pi_z, Q_z).
+
+        Args:
+            milestone: z.
+            batch_size: default the buffers' ``batch_size``.
+            transform: apply B_z's transform (e.g. recompute the VICE reward). ``False``
+                returns the stored transitions as they are, for a consumer that needs no
+                reward (a classifier's negatives): it skips the transform's cost.
+        """
+        rb = self._rbs[milestone]
+        if transform:
+            return rb.sample(batch_size)
+        index, _ = rb.sampler.sample(rb.storage, batch_size or self.default_batch_size)
+        return rb.storage.get(index)
 
     def lengths(self) -> list[int]:
         """Number of transitions stored per milestone."""

@@ -138,6 +138,23 @@ class SuccessClassifierNet(nn.Module):
         return self.head(torch.cat(parts, -1) if len(parts) > 1 else parts[0])
 
 
+def check_state_indices(
+    indices: Sequence[int] | None, state_dim: int | None
+) -> tuple[int, ...] | None:
+    """Validate a selection of state entries against the state's size."""
+    if indices is None:
+        return None
+    indices = tuple(int(i) for i in indices)
+    if state_dim is None:
+        raise ValueError("state_indices given without a state (state_key/state_dim)")
+    bad = [i for i in indices if not 0 <= i < state_dim]
+    if not indices or bad or len(set(indices)) != len(indices):
+        raise ValueError(
+            f"state_indices {list(indices)} must be distinct entries of a {state_dim}-D state"
+        )
+    return indices
+
+
 class SuccessClassifiers(nn.Module):
     """K success classifiers with stacked parameters, evaluated with ``torch.vmap``.
 
@@ -150,6 +167,11 @@ class SuccessClassifiers(nn.Module):
         state_key: key of the proprioceptive state fed after the conv features, or
             ``None`` to use images only.
         state_dim: size of the state (required with ``state_key``).
+        state_indices: the entries of the state the classifiers read (default: all). A
+            snapshot of a milestone is a static pose: its velocities are zero, while the
+            agent's experience moves, so a classifier that reads velocities separates the
+            examples from the experience by motion alone and its reward carries no signal
+            about the pose. Pass the pose entries here (e.g. positions, not velocities).
         milestone_key: key of the row's milestone index (conventions.md: ``"milestone"``);
             optional in the tensordict when K=1.
         channels, num_conv, feature_dim, num_cells, dropout: see
@@ -176,6 +198,7 @@ class SuccessClassifiers(nn.Module):
         image_size: int | None = 84,
         state_key: NestedKey | None = "state",
         state_dim: int | None = None,
+        state_indices: Sequence[int] | None = None,
         milestone_key: NestedKey = "milestone",
         channels: int = 32,
         num_conv: int = 4,
@@ -192,7 +215,10 @@ class SuccessClassifiers(nn.Module):
         self.cameras = tuple(cameras)
         self.image_size = image_size if self.cameras else None
         self.state_key = state_key
+        self.state_indices = check_state_indices(state_indices, state_dim if state_key else None)
         self.state_dim = state_dim if state_key is not None else None
+        if self.state_indices is not None:
+            self.state_dim = len(self.state_indices)
         self.milestone_key = milestone_key
         self.config = dict(
             channels=channels,
@@ -261,7 +287,10 @@ class SuccessClassifiers(nn.Module):
         if self.cameras:
             out[PIXELS] = stack_cameras([td.get(cam) for cam in self.cameras]).to(device)
         if self.state_key is not None:
-            out[STATE] = td.get(self.state_key).to(device=device, dtype=torch.float32)
+            state = td.get(self.state_key).to(device=device, dtype=torch.float32)
+            if self.state_indices is not None:
+                state = state[..., list(self.state_indices)]
+            out[STATE] = state
         return TensorDict(out, batch_size=td.batch_size, device=device)
 
     def _milestone_of(self, td: TensorDictBase, milestone: torch.Tensor | None) -> torch.Tensor:

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import nn
 
+from avail_torchrl.modules.classifiers import check_state_indices
 from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
 from avail_torchrl.transforms.random_shift import random_shift
 
@@ -194,6 +195,9 @@ class LearnedTaskPredictor(TaskPredictor):
             features, as in the success classifiers).
         sample: sample instead of argmax.
         state_key: key of the proprioceptive state.
+        state_indices: the entries of the state read (default: all); see
+            :class:`~avail_torchrl.modules.classifiers.SuccessClassifiers` (a milestone
+            snapshot is static: leave its zero velocities out).
 
     Example:
         >>> from tensordict import TensorDict
@@ -223,6 +227,7 @@ class LearnedTaskPredictor(TaskPredictor):
         feature_dim: int | None = None,
         sample: bool = False,
         state_key: str = "state",
+        state_indices: Sequence[int] | None = None,
     ) -> None:
         super().__init__(num_milestones)
         self.config: dict[str, Any] = {
@@ -237,8 +242,12 @@ class LearnedTaskPredictor(TaskPredictor):
             "feature_dim": feature_dim,
             "sample": bool(sample),
             "state_key": state_key,
+            "state_indices": None if state_indices is None else tuple(state_indices),
         }
         self.cameras = tuple(cameras)
+        self.state_indices = check_state_indices(state_indices, state_dim)
+        if self.state_indices is not None:
+            state_dim = len(self.state_indices)
         self.state_dim = state_dim
         self.sample = bool(sample)
         self.tensor_keys = self._AcceptedKeys(state=state_key)
@@ -276,6 +285,8 @@ class LearnedTaskPredictor(TaskPredictor):
             parts.append(self.encoder(pixels))
         if self.state_dim is not None:
             state = tensordict.get(self.tensor_keys.state).float()
+            if self.state_indices is not None:
+                state = state[..., list(self.state_indices)]
             if augment:
                 state = state + 0.02 * torch.randn_like(state)
             parts.append(state)

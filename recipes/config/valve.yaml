@@ -1,6 +1,7 @@
 # Paper scale (GPU): ValvePickup-v0, 16-DoF hand, two 84x84 cameras + 29-D proprioception.
 # Defaults follow the paper's appendix tables (Shared RL / Classifier Hyperparameters).
 method: avail            # avail | sac_vice | sac_sparse | forward_backward | r3l
+milestone_reward: vice   # vice (paper) | ground_truth (ablation: the env's success flags)
 seed: 0
 device: auto             # auto: cuda when available
 run_dir: null            # default runs/<profile>_<method>_<predictor>_s<seed>
@@ -18,6 +19,8 @@ milestones:
   dir: null                 # a milestone-set folder; null: capture from the simulated env
   n: 300                    # examples per milestone when captured (appendix: 300)
   n_labelled: 300           # extra oracle-labelled states for the task predictor
+  state_indices: null       # state entries the classifiers and predictor read (null: all);
+                            # snapshots are static poses: leave velocities out
 task_predictor:
   kind: learned             # learned | naive | oracle
   sample: false             # argmax (paper) or sample p(z|s)
@@ -33,7 +36,7 @@ buffer:
   storage: compact          # compact (on disk, frames stored once) | memmap | tensor (RAM)
   batch_size: 256
 droq:
-  utd: 20                   # critic/actor updates per environment step (DroQ: G=20)
+  utd: 20                   # critic/actor updates per environment step (DroQ: G=20; may be fractional)
   dropout: 0.01             # DroQ default (NOTES)
   num_augmentations: 2      # M (DrQ)
   num_target_augmentations: 2   # L (DrQ)
@@ -45,7 +48,7 @@ droq:
   alpha_init: 1.0
 vice:
   reward: log_p             # log_p (paper) | logit | p
-  steps_per_iter: 1         # classifier steps per environment step (paper: 1)
+  steps_per_iter: 1         # classifier steps per environment step (paper: 1; may be fractional)
   batch_size: 256
   lr: 3.0e-4
   mixup_alpha: 10.0

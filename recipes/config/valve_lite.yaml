@@ -8,6 +8,10 @@ env:
   pixels: false
   image_size: 48
   privileged_state: true
+milestones:
+  # gripper position, finger openings, valve pose; not the gripper velocity (entries 5-7):
+  # the snapshots are static, so velocity alone would tell them from the agent's experience
+  state_indices: [0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14]
 collector:
   total_frames: 60000
   init_random_frames: 2000

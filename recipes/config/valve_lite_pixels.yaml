@@ -6,6 +6,8 @@ env:
   id: avail_torchrl/ValvePickupLite-v0
   pixels: true
   image_size: 48
+milestones:
+  state_indices: [0, 1, 2, 3, 4]   # gripper position and fingers, not its velocity (static snapshots)
 collector:
   total_frames: 30000
   init_random_frames: 2000

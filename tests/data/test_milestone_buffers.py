@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Transform, TransformedEnv
 
 from avail_torchrl.data.milestone_buffers import MilestoneReplayBuffers, make_storage
 from avail_torchrl.modules.task_predictors import NaiveTaskPredictor
@@ -97,3 +97,23 @@ def test_dumps_loads_roundtrip(tmp_path, kind):
             torch.testing.assert_close(a[key], b[key])
     with pytest.raises(FileNotFoundError):
         fresh.loads(tmp_path / "nowhere")
+
+
+def test_sample_without_transform_returns_stored_rows():
+    """``transform=False`` skips B_z's transform (a classifier's negatives need no reward)."""
+    calls = []
+
+    class Tag(Transform):
+        def forward(self, td):
+            calls.append(td.shape)
+            td = td.copy()
+            td["tagged"] = torch.ones(td.shape)
+            return td
+
+    rbs = MilestoneReplayBuffers(K, capacity=50, batch_size=8, transform_factory=lambda z: Tag())
+    rbs.extend(tagged([0, 2, 2, 1, 0, 2]))
+    assert "tagged" in rbs.sample_milestone(2).keys() and len(calls) == 1
+    raw = rbs.sample_milestone(2, 5, transform=False)
+    assert len(calls) == 1 and "tagged" not in raw.keys()
+    assert raw.shape == (5,) and set(raw["row"].tolist()) <= {1, 2, 5}
+    assert rbs.sample_milestone(0, transform=False).shape == (8,)

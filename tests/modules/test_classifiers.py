@@ -161,3 +161,19 @@ def test_from_milestone_set(tmp_path):
     assert clf.logit(ms.examples).shape == (8,)
     state_only = SuccessClassifiers.from_milestone_set(ms, use_pixels=False, num_cells=(16,))
     assert state_only.in_keys == ["state"]
+
+
+def test_state_indices_hide_the_other_entries():
+    """With ``state_indices`` the classifiers read those entries only (e.g. not velocities)."""
+    obs = observations(6).select("state", "milestone")
+    clf = SuccessClassifiers(K, cameras=(), state_dim=4, state_indices=[0, 2], num_cells=(16,))
+    assert clf.state_dim == 2
+    clf.eval()
+    moved = obs.clone()
+    moved["state"][:, [1, 3]] += 5.0  # change the entries left out
+    torch.testing.assert_close(clf.logits(obs), clf.logits(moved))
+    moved["state"][:, 0] += 5.0
+    assert not torch.allclose(clf.logits(obs), clf.logits(moved))
+    for bad in ([4], [0, 0], []):
+        with pytest.raises(ValueError, match="state_indices"):
+            SuccessClassifiers(K, cameras=(), state_dim=4, state_indices=bad)

@@ -153,3 +153,17 @@ def test_factory_trains_on_milestone_set_saves_and_reloads(tmp_path, monkeypatch
     td = env.rollout(10, break_when_any_done=False)
     z0 = td["milestone"][0].item()
     assert td["milestone"][: ms.graph.horizons[z0]].unique().tolist() == [z0]
+
+
+def test_state_indices_select_the_entries_read_and_survive_save_load(tmp_path):
+    torch.manual_seed(0)
+    train, test = toy_images(300, seed=0), toy_images(200, seed=1)
+    p = LearnedTaskPredictor(K, cameras=(), state_dim=4, state_indices=[0], hidden=(64,))
+    p.fit(train, steps=300, batch_size=64, lr=3e-3)
+    assert p.accuracy(test) > 0.9  # the labels depend on entry 0 only
+    moved = test.clone()
+    moved["state"][:, 1:] += 5.0  # entries the predictor does not read
+    torch.testing.assert_close(p.probs(moved), p.probs(test))
+    q = LearnedTaskPredictor.load(p.save(tmp_path / "p.pt"))
+    assert q.state_indices == (0,)
+    torch.testing.assert_close(q.probs(test), p.probs(test))

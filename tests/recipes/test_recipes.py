@@ -107,6 +107,9 @@ def test_milestone_set_of_another_observation_refused(tmp_path, milestones):
     res = run(*quick(tmp_path / "run", milestones, "env.privileged_state=false"), check=False)
     assert res.returncode == 2
     assert "states.npy holds 15-D states, the env's state is 8-D" in res.stderr
+    res = run(*quick(tmp_path / "run2", milestones, "milestones.state_indices=[0,15]"), check=False)
+    assert res.returncode == 2
+    assert "milestones.state_indices [0, 15] name entries [15] outside" in res.stderr
 
 
 def test_bad_override_refused(tmp_path, milestones):
@@ -163,3 +166,14 @@ def test_evaluate_command_writes_table(tmp_path, milestones):
     assert all(r["episodes"] == 2 for r in rows)
     assert "success" in res.stdout
     assert (run_dir / "eval" / "eval.csv").read_text().startswith("step,milestone,success")
+
+
+def test_update_rate_spreads_fractional_rates_over_steps():
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from avail import UpdateRate
+
+    half = UpdateRate(0.5)
+    assert [half.take(1) for _ in range(6)] == [0, 1, 0, 1, 0, 1]
+    assert UpdateRate(20).take(3) == 60
+    quarter = UpdateRate(0.25)
+    assert sum(quarter.take(10) for _ in range(30)) == 75
