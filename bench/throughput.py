@@ -385,8 +385,10 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
-    res: dict = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} "
-                 "cores (shared)", "threads": 1}  # fmt: skip
+    # sections not run this time keep their last figures (each section runs on its own)
+    res: dict = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    res.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} "
+                "cores (shared)", "threads": 1})  # fmt: skip
     if "buffer" in args.sections:
         res["buffer"] = {
             lay: bench_buffer(lay, args.capacity, args.milestones, args.horizon, args.fills)

@@ -5,7 +5,8 @@ episodes start from random initial states (a true reset of the task); pi_z acts
 deterministically for its horizon T, and the episode succeeds when the milestone's
 ground-truth criterion (appendix "Valve3 Task") holds at its last step. A ``task`` row
 runs the whole method instead: the run's own task predictor picks the milestone every T
-steps for K segments, and success is the final milestone's criterion at the end.
+steps for ``eval.task_steps`` steps (default the K segments of the method's graph), and
+success is the final milestone's criterion at the end.
 
 Writes ``RUN_DIR/eval/eval.csv`` and ``eval.json`` (one row per snapshot, milestone),
 ``RUN_DIR/plots/eval_success.png`` and an mp4 per milestone of the last snapshot.
@@ -115,7 +116,9 @@ def evaluate_run(
         env = make_env(cfg, task_predictor if is_task else FixedTaskPredictor(K, z), spec)
         env.set_seed(cfg.seed + 1000)
         nets = make_networks(cfg, env, spec, "cpu")
-        steps = sum(horizons) if is_task else horizons[z]
+        # whole-task episodes get the same number of steps for every method (a K=1 baseline
+        # keeps practising its one milestone), so that methods compare on equal budgets
+        steps = int(cfg.eval.get("task_steps") or sum(horizons)) if is_task else horizons[z]
         for snap in snapshots:
             blob = torch.load(snap, weights_only=False)
             nets.policy.load_state_dict(blob["policy"])

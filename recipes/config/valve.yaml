@@ -63,6 +63,7 @@ eval:
   every: 25000              # environment steps between policy snapshots for evaluation
   episodes: 10              # per milestone and snapshot (EARL deployed-policy protocol)
   at_end: false             # evaluate the snapshots when training ends
+  task_steps: 300           # steps of a whole-task episode, for every method alike (3 x T)
 checkpoint:
   every: 10000              # environment steps between atomic checkpoints
 logger:

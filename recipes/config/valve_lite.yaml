@@ -18,12 +18,14 @@ collector:
   frames_per_batch: 10
 buffer:
   capacity: 100000
-  batch_size: 256
+  batch_size: 128           # deviation from 256: an update costs ~batch x width^2 FLOPs on one core
 droq:
-  utd: 4                    # deviation from DroQ's 20: 2 CPU cores (see bench/updates.py)
+  utd: 2                    # deviation from DroQ's 20: ~20 env steps/s on one core (bench/updates.py)
   num_augmentations: 1
   num_target_augmentations: 1
 vice:
+  batch_size: 128           # deviation from 256, as buffer.batch_size
+  steps_per_iter: 0.5       # deviation from 1: a classifier step every other env step (CPU)
   use_state: true
   num_cells: [256, 256]     # deviation from the paper's 3 x FC(512): state inputs are small
 task_predictor:
