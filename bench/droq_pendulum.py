@@ -127,12 +127,9 @@ def summarise(runs: dict, threshold: float) -> dict:
 
 
 def plot(runs: dict, threshold: float, path: Path) -> None:
-    import matplotlib
+    from avail_torchrl.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = pyplot().subplots(figsize=(6, 4))
     colours = {"droq": "tab:blue", "sac": "tab:orange"}
     for algo, by_seed in runs.items():
         for i, (seed, c) in enumerate(by_seed.items()):
@@ -144,9 +141,7 @@ def plot(runs: dict, threshold: float, path: Path) -> None:
     ax.set_ylabel("mean deterministic eval return")
     ax.set_title("Pendulum-v1: DroQ vs SAC, same networks")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def main() -> None:

@@ -346,20 +346,15 @@ def bench_memory(steps: int, capacity: int, utd: int, profile: str) -> dict:
 
 
 def plot_memory(mem: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from avail_torchrl.plotting import pyplot, save_figure
 
     t, rss = zip(*mem["series"])
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = pyplot().subplots(figsize=(6, 3.5))
     ax.plot(t, rss)
     ax.set_xlabel("wall time (s)")
     ax.set_ylabel("resident memory (MB)")
     ax.set_title(f"{mem['profile']}: {mem['steps']} steps, buffer {mem['capacity_per_milestone']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- main
