@@ -9,9 +9,11 @@ env:
   image_size: 48
   privileged_state: true
 milestones:
-  # gripper position, finger openings, valve pose; not the gripper velocity (entries 5-7):
-  # the snapshots are static, so velocity alone would tell them from the agent's experience
-  state_indices: [0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14]
+  # gripper position, finger openings, valve position (entries 0-4, 8-10). Left out: the
+  # gripper velocity (5-7; the snapshots are static, so velocity alone tells them from the
+  # agent's experience) and the valve quaternion (11-14; the snapshots show it upright at
+  # any yaw, the agent tips it: the classifiers then key on tilt, not on the milestone)
+  state_indices: [0, 1, 2, 3, 4, 8, 9, 10]
 collector:
   total_frames: 60000
   init_random_frames: 2000
