@@ -1,36 +1,108 @@
 """Updates per second: DroQLoss vs TorchRL's SACLoss vs bare PyTorch, same networks and batch.
 
-One update = loss forward, backward of the summed losses, one Adam step and the soft target
-update (tau 0.005). Profiles:
+One update = zero grads, loss forward, backward of the summed losses, one Adam step and the
+soft target update (tau 0.005); the TorchRL rows run it through
+:func:`~avail_torchrl.objectives.droq.make_update_step`. Profiles:
 
 - ``state``: state-only networks (state 29, action 22: ValvePickup-v0), batch 256;
+- ``valve_lite``: the lead's ``valve_lite`` recipe: state 15, action 4, K = 3 heads (the
+  batch is one milestone's, as ``sample_milestone`` gives), batch 256;
+- ``lite48``: the CPU profile of the Lite pixel recipes: 48 x 48 x 6 + state 8, action 4,
+  batch 128;
 - ``pixel84``: the paper's networks at 84 x 84 x 6 (two cameras) + state 29, action 22,
-  batch 256 (seconds per update on a CPU core: a few iterations);
-- ``lite48``: the CPU profile of the Lite recipes: 48 x 48 x 6 + state 8, action 4, batch 128.
+  batch 256 (seconds per update on a CPU core: a few iterations).
 
-Methods (all on the networks of :func:`avail_torchrl.modules.actor_critic.make_droq_networks`):
+All critics: FC(256, 256), Linear -> Dropout(0.01) -> LayerNorm -> ReLU blocks.
+
+Methods (all on the networks of :func:`avail_torchrl.modules.actor_critic.make_droq_networks`,
+whose dropout layers are ``GeometricDropout``):
 
 - ``bare``: a hand-written PyTorch DroQ/SAC update of the same modules (two critic copies
-  called in a Python loop, shared encoder, one random shift of s and of s', TanhNormal
-  written out, critic frozen for the actor loss) - what TorchRL's machinery is compared to;
-- ``droq_m1``: :class:`~avail_torchrl.objectives.droq.DroQLoss` with M = L = 1 (vmapped
-  critics); ``droq_m1_novmap``: the same with ``deactivate_vmap=True``;
-- ``droq``: DroQLoss with its defaults M = L = 2 (DrQ);
-- ``sac``: TorchRL's :class:`~torchrl.objectives.SACLoss` (squared error) on the same
-  networks. With pixels, SACLoss cannot share one encoder between actor and critics: it is
-  given the critic as ``encoder -> head`` and the actor as ``encoder -> head`` (the policy),
-  so each of the two critics gets its own encoder copy and the actor backpropagates into its
-  own (no random shift). That is what a plain SACLoss user gets.
+  called in a Python loop, dropout active in the targets, shared encoder, one random shift
+  of s and of s', TanhNormal written out, critic frozen for the actor loss, one Adam over
+  everything, foreach lerp soft update; with K heads, the head of the batch's milestone) -
+  what TorchRL's machinery is compared to (see :func:`bare_step`);
+- ``droq_m1``: :class:`~avail_torchrl.objectives.droq.DroQLoss` with M = L = 1 and its
+  defaults (critics evaluated by its loop, ``deactivate_vmap=True``);
+  ``droq_m1_vmap``: the same with TorchRL's vmap over the critics (SACLoss's default, and
+  DroQLoss's before); ``droq_m1_k1``: the K-head profile's sizes with one head;
+  ``droq_m1_compile``: ``make_update_step(..., compile=True)`` (timed after compiling);
+  ``*_fused``: with ``torch.optim.Adam(fused=True)`` (``bare_fused`` is their baseline);
+- ``droq``: DroQLoss with its defaults M = L = 2 (DrQ; state-only: forced to 1);
+- ``sac``: TorchRL's :class:`~torchrl.objectives.SACLoss` (squared error, vmapped critics)
+  on the same networks. With pixels, SACLoss cannot share one encoder between actor and
+  critics: it is given the critic as ``encoder -> head`` and the actor as
+  ``encoder -> head`` (the policy), so each of the two critics gets its own encoder copy and
+  the actor backpropagates into its own (no random shift). That is what a plain SACLoss
+  user gets.
 
 Goals (issue 6): TorchRL machinery <= 15 % over bare PyTorch (``droq_m1 / bare``), DroQ
 with M = L = 1 <= 1.2 x SAC's update (``droq_m1 / sac``).
+
+Results (``bench/results/updates.json``, ``updates.png``; one CPU thread, medians of
+interleaved updates on a machine shared with two training jobs, so absolute times carry
++-20 % of load; ratios within one run are what to compare):
+
+==========  ===============  =========  =======  ======  ===========================
+profile     method           ms/update  vs bare  vs sac  second run (ms, vs bare)
+==========  ===============  =========  =======  ======  ===========================
+state       bare                  48.5     1.00    0.72  47.6  1.00
+state       droq_m1               53.8     1.11    0.80  51.8  1.09
+state       droq_m1_vmap          67.7     1.39    1.01  71.3  1.50
+state       droq                  54.2     1.12    0.81
+state       sac                   67.0     1.38    1.00  71.6  1.51
+state       droq_m1_compile       58.0     1.20    0.87
+valve_lite  bare                  47.7     1.00    0.67  42.1  1.00
+valve_lite  droq_m1               57.2     1.20    0.80  51.1  1.21
+valve_lite  droq_m1_vmap          73.1     1.53    1.02  63.9  1.52
+valve_lite  droq_m1_k1            52.6     1.10    0.74  40.6  0.97
+valve_lite  sac                   71.4     1.50    1.00  64.7  1.54
+valve_lite  bare_fused            44.5     1.00    0.62
+valve_lite  droq_m1_fused         54.1     1.22    0.76
+lite48      bare                 395.3     1.00    0.30
+lite48      droq_m1              404.2     1.02    0.31
+lite48      droq_m1_vmap         408.6     1.03    0.31
+lite48      droq                 813.2     2.06    0.62
+lite48      sac                 1313.7     3.32    1.00
+pixel84     bare                3710.9     1.00    0.31
+pixel84     droq_m1             3708.3     1.00    0.31
+pixel84     droq_m1_vmap        3692.8     1.00    0.31
+pixel84     droq                7397.6     1.99    0.61
+pixel84     sac                12080.0     3.26    1.00
+==========  ===============  =========  =======  ======  ===========================
+
+Both goals are met on CPU: ``droq_m1 / bare`` 1.09-1.11 (state), 1.00-1.02 (pixels);
+``droq_m1 / sac`` 0.31-0.80. With K = 3 heads (``valve_lite``) the baseline is a bare
+update of one head, and DroQ is 1.20x it (1.10x, 0.97x with one head). Before these
+changes (same machine, earlier run) DroQ with vmapped critics and ``nn.Dropout`` was 1.24x
+bare on ``state``; ``droq_m1_vmap`` is now 1.4-1.5x because ``bare`` got faster too
+(``GeometricDropout``, which vmap cannot use). The GPU goal (160 updates/s at paper scale
+on one H100) is not measured: this task had no GPU.
+
+Findings. The state-profile overhead over ``bare`` was not compute: with the old vmapped
+critics the op-level profiler counted about as much aten time for DroQ as for ``bare``;
+the 1.16-1.24x was Python around them: ``vmap`` + ``to_module`` + tensordict batching
+(~1.8 ms per critic forward+backward here) and LayerNorm's vmap decomposition.
+DroQLoss now loops over the two critics, swapping the stacked parameters' slices into the
+module directly (``_qvalue_loop``; TorchRL's own ``deactivate_vmap`` pseudo-vmap and
+``torch.func.functional_call`` were slower). Separately, ``aten::bernoulli_`` (dropout
+masks, ~1 ms per 2 x 256 x 256) was the largest non-matmul op; ``GeometricDropout`` draws
+the same masks from ~p n geometric gaps (0.13 ms). K = 3 heads take the one-milestone
+fast path inside vmap and in the loop (one head runs: tested); K = 3 still costs 3-5 ms
+more than K = 1 (4.6 and 10.5 in the two runs above, 2.8 and 4.0 in two interleaved
+K = 3 / K = 1 runs), the same with vmap, all of it Python per parameter leaf: the soft
+update of every head's targets, TorchRL's ``to_module`` of the actor (a no-op swap of the
+actor's own parameters), tensordict iteration, per-call routing. ``torch.compile`` of the update works on CPU (K = 1:
+compiles in ~1.5-4 min) but did not beat the eager loop here; with K heads the
+data-dependent routing breaks the graph and it was slower: keep it off on CPU.
 
 Usage::
 
     OMP_NUM_THREADS=1 python bench/updates.py                      # all profiles
     OMP_NUM_THREADS=1 python bench/updates.py --profiles state --iters 40
+    OMP_NUM_THREADS=1 python bench/updates.py --profiles valve_lite --methods bare,droq_m1
 
-Writes ``bench/results/updates.json``.
+Writes ``bench/results/updates.json`` (profiles not rerun are kept) and ``updates.png``.
 """
 
 from __future__ import annotations
@@ -51,18 +123,40 @@ from torchrl.data import Bounded
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from avail_torchrl.modules.actor_critic import make_droq_networks
-from avail_torchrl.objectives.droq import DroQLoss
+from avail_torchrl.objectives.droq import DroQLoss, make_update_step
 from avail_torchrl.transforms.random_shift import random_shift
 
 RESULTS = Path(__file__).parent / "results"
 
 PROFILES = {
-    # name: image size (None: state only), state dim, action dim, batch, timed iterations
-    "state": {"image": None, "state": 29, "action": 22, "batch": 256, "iters": 30},
-    "pixel84": {"image": 84, "state": 29, "action": 22, "batch": 256, "iters": 2},
-    "lite48": {"image": 48, "state": 8, "action": 4, "batch": 128, "iters": 6},
-}
-METHODS = ("bare", "droq_m1", "droq_m1_novmap", "droq", "sac")
+    # name: image size (None: state only), state dim, action dim, batch, K heads (None: one
+    # task; with K the batch is milestone 1's), timed iterations, default methods
+    "state": {
+        "image": None, "state": 29, "action": 22, "batch": 256, "milestones": None,
+        "iters": 60,
+        "methods": ("bare", "droq_m1", "droq_m1_vmap", "droq", "sac", "droq_m1_compile"),
+    },
+    "valve_lite": {
+        "image": None, "state": 15, "action": 4, "batch": 256, "milestones": 3,
+        "iters": 60,
+        "methods": (
+            "bare", "droq_m1", "droq_m1_vmap", "droq_m1_k1", "sac", "bare_fused",
+            "droq_m1_fused",
+        ),
+    },
+    "lite48": {
+        "image": 48, "state": 8, "action": 4, "batch": 128, "milestones": None,
+        "iters": 6, "methods": ("bare", "droq_m1", "droq_m1_vmap", "droq", "sac"),
+    },
+    "pixel84": {
+        "image": 84, "state": 29, "action": 22, "batch": 256, "milestones": None,
+        "iters": 2, "methods": ("bare", "droq_m1", "droq_m1_vmap", "droq", "sac"),
+    },
+}  # fmt: skip
+METHODS = (
+    "bare", "droq_m1", "droq_m1_vmap", "droq_m1_k1", "droq", "sac", "droq_m1_compile",
+    "bare_fused", "droq_m1_fused",
+)  # fmt: skip
 TAU, GAMMA, LR = 0.005, 0.99, 3e-4
 
 
@@ -74,6 +168,9 @@ def make_batch(p: dict) -> TensorDict:
         for d in (obs, nxt):
             for cam in ("cam0", "cam1"):
                 d[cam] = torch.randint(0, 255, (n, image, image, 3), dtype=torch.uint8)
+    if p["milestones"]:
+        # one milestone's buffer B_z, as the recipes sample (z = 1)
+        obs["milestone"] = nxt["milestone"] = torch.full((n,), 1)
     nxt["reward"] = torch.randn(n, 1)
     nxt["done"] = torch.zeros(n, 1, dtype=torch.bool)
     nxt["terminated"] = torch.zeros(n, 1, dtype=torch.bool)
@@ -82,18 +179,29 @@ def make_batch(p: dict) -> TensorDict:
     )
 
 
-def make_nets(p: dict):
+def make_nets(p: dict, milestones: int | None = None):
     spec = Bounded(-1.0, 1.0, (p["action"],))
     pixel_keys = ("cam0", "cam1") if p["image"] else ()
     return make_droq_networks(
-        spec, pixel_keys=pixel_keys, image_size=p["image"] or 84, state_dim=p["state"]
+        spec,
+        pixel_keys=pixel_keys,
+        image_size=p["image"] or 84,
+        state_dim=p["state"],
+        num_milestones=milestones,
     )
 
 
+def make_adam(params, adam: str) -> torch.optim.Optimizer:
+    """Adam 3e-4; ``adam`` picks torch's implementation (the same for every method)."""
+    kwargs = {"foreach": {"foreach": True}, "fused": {"fused": True}}.get(adam, {})
+    return torch.optim.Adam(params, lr=LR, **kwargs)
+
+
 # -- TorchRL losses ------------------------------------------------------------------------
-def torchrl_step(p: dict, method: str):
+def torchrl_step(p: dict, method: str, adam: str):
     torch.manual_seed(0)
-    nets = make_nets(p)
+    milestones = None if method == "droq_m1_k1" else p["milestones"]
+    nets = make_nets(p, milestones)
     if method == "sac":
         if nets.encoder is None:
             actor, qvalue = nets.actor, nets.qvalue
@@ -109,20 +217,14 @@ def torchrl_step(p: dict, method: str):
             nets.encoder,
             num_augmentations=m,
             num_target_augmentations=m,
-            deactivate_vmap=method.endswith("novmap"),
+            num_milestones=milestones,
+            deactivate_vmap=not method.endswith("_vmap"),
         )
     loss.make_value_estimator(gamma=GAMMA)
     updater = SoftUpdate(loss, tau=TAU)
-    optim = torch.optim.Adam(loss.parameters(), lr=LR)
-
-    def step(td):
-        out = loss(td)
-        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
-        optim.step()
-        optim.zero_grad(set_to_none=True)
-        updater.step()
-
-    return step
+    optim = make_adam(loss.parameters(), "fused" if method.endswith("_fused") else adam)
+    # the same update for SACLoss (make_update_step only calls loss(batch))
+    return make_update_step(loss, optim, updater, compile=method.endswith("_compile"))
 
 
 # -- bare PyTorch ----------------------------------------------------------------------------
@@ -131,21 +233,34 @@ def _mlp(module: nn.Module) -> nn.Module:
     return module.module
 
 
-def bare_step(p: dict):
-    """The same update written with plain PyTorch modules and tensors."""
+def bare_step(p: dict, adam: str):
+    """The same update written with plain PyTorch modules and tensors.
+
+    Same math as DroQLoss with M = L = 1 (checked by reading both): two critics with
+    Dropout -> LayerNorm blocks in train mode everywhere (targets included, each critic its
+    own masks), min over the two target critics minus alpha log pi for the TD(0) target
+    (bootstrapping on ``terminated``), squared error summed over critics and averaged over
+    the batch, the actor on detached critics (and features), the temperature loss on
+    -log_alpha (log pi + target entropy), one Adam step over all of it, then
+    target <- (1 - tau) target + tau online. With K heads the batch is one milestone's, so
+    the update is that of milestone 1's heads (what MilestoneMLP routes to).
+    """
     torch.manual_seed(0)
-    nets = make_nets(p)
+    nets = make_nets(p, p["milestones"])
     encoder = nets.encoder.module if nets.encoder is not None else None
     actor_mlp = nets.actor.module[0][0].module
     extractor = nets.actor.module[0][1].module
-    critics = nn.ModuleList([copy.deepcopy(_mlp(nets.qvalue)) for _ in range(2)])
+    critic_mlp = _mlp(nets.qvalue)
+    if p["milestones"]:
+        actor_mlp, critic_mlp = actor_mlp.heads[1], critic_mlp.heads[1]
+    critics = nn.ModuleList([copy.deepcopy(critic_mlp) for _ in range(2)])
     targets = copy.deepcopy(critics).requires_grad_(False)
     log_alpha = torch.zeros((), requires_grad=True)
     target_entropy = -float(p["action"])
     params = [*critics.parameters(), *actor_mlp.parameters(), log_alpha]
     if encoder is not None:
         params += list(encoder.parameters())
-    optim = torch.optim.Adam(params, lr=LR)
+    optim = make_adam(params, adam)
     cams = ("cam0", "cam1")
 
     def features(td):
@@ -190,12 +305,21 @@ def bare_step(p: dict):
     return step
 
 
-def bench_profile(name: str, p: dict, iters: int, warmup: int, methods) -> dict:
+def bench_profile(p: dict, iters: int, warmup: int, methods, adam: str) -> dict:
     td = make_batch(p)
-    steps = {m: bare_step(p) if m == "bare" else torchrl_step(p, m) for m in methods}
-    for step in steps.values():
-        for _ in range(warmup):
+    steps = {}
+    for m in methods:
+        if m.startswith("bare"):
+            steps[m] = bare_step(p, "fused" if m.endswith("_fused") else adam)
+        else:
+            steps[m] = torchrl_step(p, m, adam)
+    for m, step in steps.items():
+        t0 = time.perf_counter()
+        # compiling takes the first calls (and one recompile once Adam has its state)
+        for _ in range(warmup + (3 if m.endswith("_compile") else 0)):
             step(td.clone())
+        if m.endswith("_compile"):
+            print(f"  ({m}: compiled and warmed up in {time.perf_counter() - t0:.0f} s)")
     times = {m: [] for m in methods}
     # Interleave methods so that load from other processes hits all of them alike.
     for _ in range(iters):
@@ -207,43 +331,88 @@ def bench_profile(name: str, p: dict, iters: int, warmup: int, methods) -> dict:
     out = {}
     for m, ts in times.items():
         med = statistics.median(ts)
-        out[m] = {"ms_per_update": 1000 * med, "updates_per_s": 1 / med, "samples_ms": ts}
+        out[m] = {"ms_per_update": 1000 * med, "updates_per_s": 1 / med, "samples_s": ts}
     return out
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--profiles", default="state,lite48,pixel84")
-    p.add_argument("--methods", default=",".join(METHODS))
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("\n\n", 1)[1],
+    )
+    p.add_argument("--profiles", default="state,valve_lite", help=f"of {', '.join(PROFILES)}")
+    p.add_argument(
+        "--methods", default=None, help=f"of {', '.join(METHODS)} (default: per profile)"
+    )
     p.add_argument("--iters", type=int, default=None, help="timed updates per method")
-    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--adam", choices=("default", "foreach", "fused"), default="default")
     p.add_argument("--out", type=Path, default=RESULTS / "updates.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    methods = args.methods.split(",")
-    results = {"threads": args.threads, "device": "cpu", "profiles": {}}
-    header = f"{'profile':9s}{'method':16s}{'ms/update':>11s}{'updates/s':>11s}{'vs bare':>9s}{'vs sac':>8s}"
+    results = {"threads": args.threads, "device": "cpu", "adam": args.adam, "profiles": {}}
+    if args.out.exists():  # keep the profiles not rerun
+        old = json.loads(args.out.read_text())
+        if old.get("adam", "default") == args.adam:
+            results["profiles"] = old.get("profiles", {})
+    header = (
+        f"{'profile':11s}{'method':17s}{'ms/update':>10s}{'updates/s':>10s}"
+        f"{'vs bare':>9s}{'vs sac':>8s}"
+    )
     print(header)
     for name in args.profiles.split(","):
         prof = PROFILES[name]
+        methods = args.methods.split(",") if args.methods else list(prof["methods"])
         iters = args.iters or prof["iters"]
-        warmup = args.warmup if name != "state" else max(args.warmup, 5)
-        res = bench_profile(name, prof, iters, warmup, methods)
+        warmup = args.warmup if prof["image"] is None else min(args.warmup, 1)
+        res = bench_profile(prof, iters, warmup, methods, args.adam)
         for m, r in res.items():
-            if "bare" in res:
-                r["ratio_vs_bare"] = r["ms_per_update"] / res["bare"]["ms_per_update"]
+            # fused-Adam rows against the fused-Adam bare loop
+            base = "bare_fused" if m.endswith("_fused") and "bare_fused" in res else "bare"
+            if base in res:
+                r["ratio_vs_bare"] = r["ms_per_update"] / res[base]["ms_per_update"]
             if "sac" in res:
                 r["ratio_vs_sac"] = r["ms_per_update"] / res["sac"]["ms_per_update"]
             print(
-                f"{name:9s}{m:16s}{r['ms_per_update']:11.1f}{r['updates_per_s']:11.2f}"
-                f"{r.get('ratio_vs_bare', float('nan')):9.2f}{r.get('ratio_vs_sac', float('nan')):8.2f}",
+                f"{name:11s}{m:17s}{r['ms_per_update']:10.1f}{r['updates_per_s']:10.2f}"
+                f"{r.get('ratio_vs_bare', float('nan')):9.2f}"
+                f"{r.get('ratio_vs_sac', float('nan')):8.2f}",
                 flush=True,
             )
-        results["profiles"][name] = {"config": prof | {"iters": iters}, "methods": res}
+        config = {k: v for k, v in prof.items() if k != "methods"}
+        results["profiles"][name] = {"config": config | {"iters": iters}, "methods": res}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {args.out}")
+    plot(results, args.out.with_suffix(".png"))
+    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+
+
+def plot(results: dict, path: Path) -> None:
+    """One panel per profile: ms per update of each method, labelled with its ratio vs bare."""
+    from avail_torchrl.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    profiles = results["profiles"]
+    fig, axes = plt.subplots(1, len(profiles), figsize=(4.2 * len(profiles), 3.6), squeeze=False)
+    for ax, (name, prof) in zip(axes[0], profiles.items()):
+        methods = prof["methods"]
+        names = list(methods)
+        ms = [methods[m]["ms_per_update"] for m in names]
+        bars = ax.barh(names, ms, color=["0.5" if m.startswith("bare") else "C0" for m in names])
+        for bar, m in zip(bars, names):
+            ratio = methods[m].get("ratio_vs_bare")
+            if ratio is not None:
+                ax.text(bar.get_width(), bar.get_y() + bar.get_height() / 2,
+                        f" {ratio:.2f}x", va="center", fontsize=8)  # fmt: skip
+        ax.set_xlim(0, 1.25 * max(ms))
+        ax.invert_yaxis()
+        ax.set_xlabel("ms per update (1 CPU thread)")
+        ax.set_title(name, fontsize=10)
+    fig.suptitle("DroQ update cost; labels: ratio vs bare PyTorch", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
 
 
 if __name__ == "__main__":

@@ -10,11 +10,7 @@ from avail_torchrl.modules.actor_critic import (
 )
 from avail_torchrl.modules.classifiers import SuccessClassifierNet, SuccessClassifiers
 from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
-from avail_torchrl.modules.multihead import (
-    MilestoneMLP,
-    make_milestone_actor,
-    make_milestone_qvalue,
-)
+from avail_torchrl.modules.multihead import GeometricDropout, MilestoneMLP, make_mlp
 from avail_torchrl.modules.task_predictors import (
     LearnedTaskPredictor,
     NaiveTaskPredictor,
@@ -25,6 +21,7 @@ from avail_torchrl.modules.task_predictors import (
 
 __all__ = [
     "DroQNetworks",
+    "GeometricDropout",
     "LearnedTaskPredictor",
     "MilestoneMLP",
     "NaiveTaskPredictor",
@@ -37,8 +34,7 @@ __all__ = [
     "make_actor_head",
     "make_droq_networks",
     "make_encoder",
-    "make_milestone_actor",
-    "make_milestone_qvalue",
+    "make_mlp",
     "make_qvalue_head",
     "make_task_predictor",
     "stack_cameras",

@@ -43,10 +43,10 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, TensorSpec
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
 from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
-from avail_torchrl.modules.multihead import MilestoneMLP
+from avail_torchrl.modules.multihead import MilestoneMLP, make_mlp
 
 __all__ = [
     "DroQNetworks",
@@ -145,7 +145,7 @@ def _head(
     dropout: float = 0.0,
     layer_norm: bool = False,
 ) -> nn.Module:
-    """A plain TorchRL MLP (one task) or K per-milestone MLPs; same hidden-block order."""
+    """A plain MLP (one task) or K per-milestone MLPs; same hidden-block order."""
     if num_milestones is not None:
         return MilestoneMLP(
             in_features,
@@ -156,15 +156,8 @@ def _head(
             dropout=dropout,
             layer_norm=layer_norm,
         )
-    return MLP(
-        in_features=in_features,
-        out_features=out_features,
-        num_cells=list(num_cells),
-        activation_class=nn.ReLU,  # the paper's (and SAC's) ReLU, not TorchRL's Tanh default
-        dropout=dropout if dropout > 0 else None,
-        norm_class=nn.LayerNorm if layer_norm else None,
-        norm_kwargs=[{"normalized_shape": c} for c in num_cells] if layer_norm else None,
-    )
+    # the paper's (and SAC's) ReLU, not TorchRL's Tanh default
+    return make_mlp(in_features, out_features, num_cells, nn.ReLU, dropout, layer_norm)
 
 
 def make_actor_head(

@@ -31,29 +31,149 @@ Design notes (why it is built this way):
 
 * Hidden blocks are Linear -> Dropout -> LayerNorm -> activation, the DroQ order (Hiraoka
   et al. 2021), which is also what :class:`torchrl.modules.MLP` builds from ``dropout`` and
-  ``norm_class``.
+  ``norm_class`` (:func:`make_mlp`). The dropout layers are :class:`GeometricDropout`: the
+  same masks' distribution, drawn from about ``p n`` instead of ``n`` random numbers on CPU
+  (at DroQ's p = 0.01, ``bernoulli_`` was the largest non-matmul cost of a state update).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.data import Bounded, TensorSpec
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torch.nn import functional as F
+from torchrl.modules import MLP
 
 __all__ = [
+    "GeometricDropout",
     "MilestoneMLP",
-    "make_milestone_actor",
-    "make_milestone_qvalue",
+    "make_mlp",
+    "sparse_dropout_mask",
 ]
+
+#: Largest dropout rate for which :class:`GeometricDropout` draws sparse masks (measured on
+#: one CPU core, 2 x 256 x 256 masks: 0.13 ms vs 1.2 ms at p = 0.01, 0.9 vs 1.6 ms at 0.2,
+#: about even at 0.3).
+SPARSE_DROPOUT_MAX_P = 0.25
+#: Below this many elements the few extra ops of the sparse mask cost more than they save.
+SPARSE_DROPOUT_MIN_NUMEL = 4096
 
 
 def _is_functorch_wrapped(t: torch.Tensor) -> bool:
     """Whether ``t`` is a functorch wrapper (e.g. batched by ``vmap``): no ``.tolist()`` then."""
     return torch._C._functorch.is_functorch_wrapped_tensor(t)
+
+
+class GeometricDropout(nn.Dropout):
+    """:class:`torch.nn.Dropout` whose CPU masks cost O(p n) random numbers instead of O(n).
+
+    Same distribution as ``nn.Dropout`` (inverted dropout: every element zeroed
+    independently with probability ``p``, the others scaled by ``1 / (1 - p)``), drawn
+    differently: the gaps between dropped elements of an i.i.d. Bernoulli(p) sequence are
+    i.i.d. Geometric(p), so the dropped positions are the cumulative sums of about ``p n``
+    geometric variates. At DroQ's ``p = 0.01`` that is 1 % of the random numbers
+    ``bernoulli_`` draws; on these CPUs ``bernoulli_`` was ~15 % of a state-based DroQ
+    update (``bench/updates.py``).
+
+    The sparse path runs only where it is exact and faster: training mode, a CPU tensor of
+    at least ``SPARSE_DROPOUT_MIN_NUMEL`` elements, ``0 < p <= SPARSE_DROPOUT_MAX_P``,
+    outside ``torch.compile`` (whose fused kernels draw their own masks cheaply) and outside
+    ``vmap`` (a mask drawn outside the vmapped dimension would be shared by every vmapped
+    critic; there ``F.dropout`` with TorchRL's ``randomness="different"`` is used).
+    Elsewhere it is ``nn.Dropout``. Being a subclass, TorchRL still recognises it as a
+    random module (``vmap_randomness="different"``) and state dicts are unchanged.
+
+    Args:
+        p: probability of zeroing an element.
+        inplace: as in :class:`torch.nn.Dropout`.
+
+    Example:
+        >>> drop = GeometricDropout(0.01)
+        >>> y = drop(torch.ones(256, 256))
+        >>> bool(((y == 0) | (y == 1 / 0.99)).all()), 0.005 < float((y == 0).float().mean()) < 0.015
+        (True, True)
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.p
+        if (
+            not self.training
+            or not 0.0 < p <= SPARSE_DROPOUT_MAX_P
+            or x.device.type != "cpu"
+            or not x.dtype.is_floating_point
+            or x.numel() < SPARSE_DROPOUT_MIN_NUMEL
+            or torch.compiler.is_compiling()
+            or _is_functorch_wrapped(x)
+        ):
+            return F.dropout(x, p, self.training, self.inplace)
+        mask = sparse_dropout_mask(x.numel(), p, dtype=x.dtype).view(x.shape)
+        return x.mul_(mask) if self.inplace else x * mask
+
+
+def sparse_dropout_mask(
+    numel: int, p: float, dtype: torch.dtype = torch.float32, generator=None
+) -> torch.Tensor:
+    """Flat inverted-dropout mask: 0 with probability ``p``, else ``1 / (1 - p)``.
+
+    Drawn as cumulative sums of Geometric(p) gaps (see :class:`GeometricDropout`).
+    """
+    expected = numel * p
+    # enough gaps to pass the end with overwhelming probability (+6 sd); topped up if not
+    count = int(expected + 6.0 * math.sqrt(expected) + 8)
+    # float64 + int64: exact for any gap and any position
+    pos = torch.empty(count, dtype=torch.float64).geometric_(p, generator=generator)
+    pos = pos.long().cumsum_(0).sub_(1)
+    while pos[-1] < numel:  # one host read; the top-up almost never runs
+        more = torch.empty(count, dtype=torch.float64).geometric_(p, generator=generator)
+        pos = torch.cat([pos, more.long().cumsum_(0).add_(pos[-1])])
+    mask = torch.full((numel + 1,), 1.0 / (1.0 - p), dtype=dtype)
+    mask[pos.clamp_max_(numel)] = 0.0  # index ``numel`` is a sink for positions past the end
+    return mask[:numel]
+
+
+def make_mlp(
+    in_features: int,
+    out_features: int,
+    num_cells: Sequence[int] = (256, 256),
+    activation_class: type[nn.Module] = nn.ReLU,
+    dropout: float = 0.0,
+    layer_norm: bool = False,
+) -> MLP:
+    """A TorchRL :class:`~torchrl.modules.MLP` in the DroQ block order, with fast dropout.
+
+    Hidden blocks are Linear -> Dropout -> LayerNorm -> activation (TorchRL's order with
+    ``dropout`` and ``norm_class``; DroQ's, Hiraoka et al. 2021); its ``nn.Dropout`` layers
+    are replaced by :class:`GeometricDropout` (same distribution, cheaper on CPU).
+
+    Args:
+        in_features: input size.
+        out_features: output size.
+        num_cells: hidden sizes (paper: 256, 256).
+        activation_class: hidden activation (ReLU, the paper's; TorchRL's default is Tanh).
+        dropout: dropout rate of the hidden blocks, ``0`` for none (DroQ: 0.01).
+        layer_norm: LayerNorm in the hidden blocks (DroQ).
+
+    Example:
+        >>> mlp = make_mlp(4, 1, num_cells=(8,), dropout=0.01, layer_norm=True)
+        >>> [type(m).__name__ for m in mlp]
+        ['Linear', 'GeometricDropout', 'LayerNorm', 'ReLU', 'Linear']
+    """
+    num_cells = [int(c) for c in num_cells]
+    mlp = MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=num_cells,
+        activation_class=activation_class,
+        dropout=dropout if dropout > 0 else None,
+        norm_class=nn.LayerNorm if layer_norm else None,
+        norm_kwargs=[{"normalized_shape": c} for c in num_cells] if layer_norm else None,
+    )
+    for i, layer in enumerate(mlp):
+        if type(layer) is nn.Dropout:
+            mlp[i] = GeometricDropout(layer.p)
+    return mlp
 
 
 class MilestoneMLP(nn.Module):
@@ -114,17 +234,13 @@ class MilestoneMLP(nn.Module):
 
     def _make_head(self, activation_class: type[nn.Module]) -> nn.Module:
         """Build one head; override to change the per-milestone architecture."""
-        norm_kwargs = None
-        if self.layer_norm:
-            norm_kwargs = [{"normalized_shape": c} for c in self.num_cells]
-        return MLP(
-            in_features=self.in_features,
-            out_features=self.out_features,
-            num_cells=list(self.num_cells),
+        return make_mlp(
+            self.in_features,
+            self.out_features,
+            self.num_cells,
             activation_class=activation_class,
-            dropout=self.dropout if self.dropout > 0 else None,
-            norm_class=nn.LayerNorm if self.layer_norm else None,
-            norm_kwargs=norm_kwargs,
+            dropout=self.dropout,
+            layer_norm=self.layer_norm,
         )
 
     def head_parameters(self, milestone: int):
@@ -165,6 +281,13 @@ class MilestoneMLP(nn.Module):
         if flat_m.numel() == 0:
             return self.heads[0](x)
         k = self.num_milestones
+        # the usual case first, with one op and one host sync: a single milestone
+        lo, hi = torch.stack(torch.aminmax(flat_m)).tolist()
+        if lo == hi:
+            if not 0 <= lo < k:
+                raise IndexError(f"milestone values must lie in [0, {k}), got {lo}")
+            # a batch from one buffer B_z: no gather, the other heads untouched
+            return self.heads[lo](x)
         # one host sync: bin 0 counts values < 0, bin K + 1 values >= K
         counts = torch.bincount((flat_m + 1).clamp(0, k + 1), minlength=k + 2).tolist()
         if counts[0] or counts[-1]:
@@ -173,9 +296,6 @@ class MilestoneMLP(nn.Module):
             )
         counts = counts[1:-1]
         present = [z for z, c in enumerate(counts) if c]
-        if len(present) == 1:
-            # the usual case (a batch from one buffer B_z): no gather, other heads untouched
-            return self.heads[present[0]](x)
         flat_x = x.reshape(-1, x.shape[-1])
         order = torch.argsort(flat_m, stable=True)
         groups = flat_x[order].split([counts[z] for z in present])
@@ -195,136 +315,3 @@ class MilestoneMLP(nn.Module):
             f"num_milestones={self.num_milestones}, num_cells={self.num_cells}, "
             f"dropout={self.dropout}, layer_norm={self.layer_norm}"
         )
-
-
-def make_milestone_actor(
-    action_spec: TensorSpec,
-    num_milestones: int,
-    in_keys: Sequence[str] = ("state",),
-    in_features: int | None = None,
-    num_cells: Sequence[int] = (256, 256),
-    activation_class: type[nn.Module] = nn.ReLU,
-    milestone_key: str = "milestone",
-    action_key: str = "action",
-    backbone: nn.Module | None = None,
-    scale_lb: float = 1e-4,
-) -> ProbabilisticActor:
-    """A K-head TanhNormal policy: a TorchRL :class:`ProbabilisticActor` routed by milestone.
-
-    The policy reads ``in_keys`` and ``milestone_key`` from the tensordict, runs the head of
-    each element's milestone, and samples a ``TanhNormal`` action bounded by ``action_spec``
-    (SAC's actor, as in the paper's "Shared RL Hyperparameters": FC(256, 256), FC(256, |A|)
-    per head). It honours :func:`torchrl.envs.utils.set_exploration_type` (``RANDOM``
-    samples, ``DETERMINISTIC`` takes the tanh of the mean) and runs in a
-    :class:`torchrl.collectors.Collector` once the env writes ``milestone`` into its
-    observations (``TaskSwitch`` does).
-
-    Args:
-        action_spec: the env's action spec (bounded; its shape gives the action size).
-        num_milestones: K.
-        in_keys: observation keys concatenated into the heads' input. With ``backbone``
-            these are the backbone's outputs.
-        in_features: input size of the heads (the summed sizes of ``in_keys``); required.
-        num_cells: hidden sizes of each head.
-        activation_class: hidden activation.
-        milestone_key: the key holding the milestone index.
-        action_key: where the action is written.
-        backbone: an optional :class:`~tensordict.nn.TensorDictModuleBase` run first (e.g.
-            a pixel encoder writing a feature key); shared by all heads.
-        scale_lb: lower bound of the Normal's scale.
-
-    Example:
-        >>> from torchrl.data import Bounded
-        >>> spec = Bounded(-1.0, 1.0, shape=(2,))
-        >>> actor = make_milestone_actor(spec, num_milestones=3, in_features=4)
-        >>> from tensordict import TensorDict
-        >>> td = TensorDict({"state": torch.randn(5, 4), "milestone": torch.tensor([0, 1, 2, 0, 1])}, [5])
-        >>> actor(td)["action"].shape
-        torch.Size([5, 2])
-    """
-    if in_features is None:
-        raise ValueError(
-            "make_milestone_actor needs in_features (size of the concatenated in_keys)"
-        )
-    action_dim = int(action_spec.shape[-1])
-    heads = MilestoneMLP(
-        in_features=in_features,
-        out_features=2 * action_dim,
-        num_milestones=num_milestones,
-        num_cells=num_cells,
-        activation_class=activation_class,
-    )
-    modules: list[nn.Module] = []
-    if backbone is not None:
-        modules.append(backbone)
-    modules.append(
-        TensorDictModule(heads, in_keys=[*in_keys, milestone_key], out_keys=["_actor_param"])
-    )
-    modules.append(
-        TensorDictModule(
-            NormalParamExtractor(scale_lb=scale_lb),
-            in_keys=["_actor_param"],
-            out_keys=["loc", "scale"],
-        )
-    )
-    if isinstance(action_spec, Bounded):
-        low, high = action_spec.space.low, action_spec.space.high
-    else:
-        low, high = -1.0, 1.0
-    return ProbabilisticActor(
-        module=TensorDictSequential(*modules),
-        in_keys=["loc", "scale"],
-        out_keys=[action_key],
-        spec=action_spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": low, "high": high},
-        return_log_prob=False,
-    )
-
-
-def make_milestone_qvalue(
-    num_milestones: int,
-    in_features: int,
-    in_keys: Sequence[str] = ("state", "action"),
-    num_cells: Sequence[int] = (256, 256),
-    activation_class: type[nn.Module] = nn.ReLU,
-    dropout: float = 0.0,
-    layer_norm: bool = False,
-    milestone_key: str = "milestone",
-    out_key: str = "state_action_value",
-) -> ValueOperator:
-    """A K-head Q(s, a) critic for TorchRL's ``SACLoss`` (and DroQ: ``dropout``, ``layer_norm``).
-
-    ``SACLoss(actor, qvalue, num_qvalue_nets=2)`` expands the critic's parameters into 2 copies
-    and vmaps over them; each copy holds K heads, and every Q-value is computed by the head
-    of its sample's milestone.
-
-    Args:
-        num_milestones: K.
-        in_features: size of the concatenated ``in_keys`` (observation + action).
-        in_keys: keys concatenated into the input (the action among them).
-        num_cells: hidden sizes (paper: FC(256, 256)).
-        activation_class: hidden activation.
-        dropout: DroQ dropout rate (0.01 in the reference; 0 for plain SAC).
-        layer_norm: DroQ LayerNorm.
-        milestone_key: key of the milestone index.
-        out_key: key of the Q-value.
-
-    Example:
-        >>> q = make_milestone_qvalue(3, in_features=6, dropout=0.01, layer_norm=True)
-        >>> from tensordict import TensorDict
-        >>> td = TensorDict({"state": torch.randn(5, 4), "action": torch.randn(5, 2),
-        ...                  "milestone": torch.zeros(5, dtype=torch.long)}, [5])
-        >>> q(td)["state_action_value"].shape
-        torch.Size([5, 1])
-    """
-    net = MilestoneMLP(
-        in_features=in_features,
-        out_features=1,
-        num_milestones=num_milestones,
-        num_cells=num_cells,
-        activation_class=activation_class,
-        dropout=dropout,
-        layer_norm=layer_norm,
-    )
-    return ValueOperator(net, in_keys=[*in_keys, milestone_key], out_keys=[out_key])

@@ -23,7 +23,7 @@ temperatures.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -31,12 +31,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
-from torchrl.objectives import SACLoss
-from torchrl.objectives.utils import distance_loss
+from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives.utils import _vmap_func, distance_loss
 
 from avail_torchrl.transforms.random_shift import DEFAULT_PAD, random_shift
 
-__all__ = ["DroQLoss"]
+__all__ = ["DroQLoss", "make_update_step"]
 
 
 class DroQLoss(SACLoss):
@@ -85,6 +85,14 @@ class DroQLoss(SACLoss):
     - ``alpha_init=1.0``: SACLoss's default and the DroQ/REDQ reference's (log alpha = 0).
       DrQ starts at 0.1.
 
+    Speed (``bench/updates.py``, one CPU core): the critics are evaluated by a plain loop
+    over their stacked parameters (:meth:`_qvalue_loop`, ``deactivate_vmap=True`` by
+    default here; TorchRL's vmap with ``deactivate_vmap=False``), which was about 20 %
+    faster per state update than vmap, and their dropout layers are
+    :class:`~avail_torchrl.modules.multihead.GeometricDropout` (built by
+    :func:`~avail_torchrl.modules.actor_critic.make_qvalue_head`). The loss math does not
+    change with either. :func:`make_update_step` wraps one update, optionally compiled.
+
     Dropout is on while the loss is in ``train()`` mode (the default). ``loss.eval()``
     switches it off in the critics and their targets: unlike SACLoss, whose functional
     networks sit outside ``_modules`` and ignore ``train``/``eval``, DroQLoss forwards the
@@ -113,8 +121,9 @@ class DroQLoss(SACLoss):
         alpha_init: initial temperature.
         target_entropy: ``"auto"`` (-|A| from the action spec) or a number.
         **kwargs: other :class:`~torchrl.objectives.SACLoss` arguments (``action_spec``,
-            ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ``deactivate_vmap``, ...).
-            ``reduction`` must be ``"mean"`` or ``"sum"``.
+            ``fixed_alpha``, ``min_alpha``, ``max_alpha``, ...). ``reduction`` must be
+            ``"mean"`` or ``"sum"``. ``deactivate_vmap`` defaults to ``True`` here (SACLoss:
+            ``False``): the critic loop above; ``False`` vmaps the critics as SACLoss does.
 
     Example:
         >>> from torchrl.data import Bounded
@@ -183,6 +192,9 @@ class DroQLoss(SACLoss):
             raise ValueError(f"DroQLoss supports reduction 'mean' or 'sum', got {reduction!r}")
         if num_augmentations < 1 or num_target_augmentations < 1:
             raise ValueError("num_augmentations and num_target_augmentations must be >= 1")
+        # A plain loop over the critics is faster than vmap here (bench/updates.py); see
+        # ``_make_vmap``. ``deactivate_vmap=False`` gives TorchRL's vmap back.
+        kwargs.setdefault("deactivate_vmap", True)
         super().__init__(
             actor_network,
             qvalue_network,
@@ -230,6 +242,100 @@ class DroQLoss(SACLoss):
             if net is not None:
                 net.train(mode)
         return self
+
+    # -- critic ensemble -------------------------------------------------------------------
+    def _make_vmap(self) -> None:
+        """Set how the ``num_qvalue_nets`` critics are evaluated over stacked parameters.
+
+        With ``deactivate_vmap=True`` (DroQLoss's default) and a critic that is a plain
+        :class:`~tensordict.nn.TensorDictModule` (``ValueOperator``), :meth:`_qvalue_loop`
+        replaces both ``vmap`` and TorchRL's pseudo-vmap: per update that removed about
+        3 ms of vmap / ``to_module`` / tensordict bookkeeping on a 256 x 256 state critic
+        (one core), and LayerNorm runs natively instead of its vmap decomposition. Each
+        critic draws its own dropout masks either way (vmap's ``randomness="different"``).
+        Other critics (e.g. a ``TensorDictSequential``) keep SACLoss's implementation.
+        """
+        super()._make_vmap()
+        net = self.qvalue_network
+        plain = (
+            type(net).forward is TensorDictModule.forward
+            and len(net.out_keys) == 1
+            and not net._forward_hooks
+            and not net._forward_pre_hooks
+        )
+        if self.deactivate_vmap and plain:
+            self._vmap_qnetworkN0 = self._qvalue_loop
+            # under torch.compile: a real vmap, which dynamo traces into one graph (the
+            # loop's cached slices and module patching would make it recompile)
+            self._vmap_for_compile = _vmap_func(
+                self.qvalue_network, (None, 0), randomness=self.vmap_randomness
+            )
+
+    def _qvalue_loop(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        """The critics' outputs ``[num_qvalue_nets, *batch, 1]`` (one call per critic).
+
+        ``params`` are SACLoss's stacked critic parameters (online, target or detached).
+        Each critic is the critic's inner module called on plain tensors with the slices
+        ``params[i]`` put in place of its parameters (as ``to_module`` or
+        :func:`torch.func.functional_call` do, without their per-call bookkeeping, which
+        cost more than the 256 x 256 critic's matmuls here); gradients reach the stacked
+        leaves through ``unbind``. The returned tensordict holds only the output key.
+        """
+        if torch.compiler.is_compiling():
+            return self._vmap_for_compile(tensordict, params)
+        net = self.qvalue_network
+        inputs = tuple(tensordict.get(key) for key in net.in_keys)
+        slots, leaves, per_net = self._critic_leaves(params)
+        if per_net is None:  # a fresh graph: gradients flow to the stacked leaves
+            per_net = list(zip(*(leaf.unbind(0) for leaf in leaves)))
+        saved = [store[name] for store, name in slots]
+        outs = []
+        try:
+            for values in per_net:
+                for (store, name), value in zip(slots, values):
+                    store[name] = value
+                outs.append(net.module(*inputs))
+        finally:
+            for (store, name), value in zip(slots, saved):
+                store[name] = value
+        out = torch.stack(outs)
+        return TensorDict._new_unsafe(
+            {net.out_keys[0]: out}, batch_size=out.shape[:1] + tensordict.batch_size
+        )
+
+    def _critic_leaves(self, params: TensorDictBase) -> tuple[list, list, list | None]:
+        """Where each leaf of ``params`` goes in the critic, the stacked leaves, and their
+        per-critic slices where these can be reused (parameters without gradient).
+
+        Cached per ``params`` object (online, target, detached: SACLoss keeps them): listing
+        a tensordict's 10-30 leaves and slicing them took about as long as a critic layer.
+        Reusing slices of the target and detached parameters is safe because the soft
+        update and the optimiser change them in place. The ``_cache`` prefix lets
+        LossModule's ``_erase_cache`` drop it with its own caches on ``.to()`` (``_apply``),
+        when leaves may be replaced.
+        """
+        cache = self.__dict__.setdefault("_cache_critic_leaves", {})
+        entry = cache.get(id(params))
+        if entry is None or entry[0] is not params:
+            keys, leaves = [], []
+            for key, leaf in params.items(True, True):
+                keys.append(key)
+                leaves.append(leaf)
+            slots = []
+            for key in keys:
+                # keys are relative to the TensorDictModule: ("module", <path>..., name)
+                module = self.qvalue_network.get_submodule(".".join(key[:-1]))
+                name = key[-1]
+                store = module._parameters if name in module._parameters else module._buffers
+                if name not in store:
+                    raise KeyError(f"critic has no parameter or buffer {'.'.join(key)}")
+                slots.append((store, name))
+            per_net = None
+            if not any(leaf.requires_grad for leaf in leaves):
+                per_net = list(zip(*(leaf.unbind(0) for leaf in leaves)))
+            # ``params`` itself is kept so that its id cannot be reused by another object
+            entry = cache[id(params)] = (params, slots, leaves, per_net)
+        return entry[1], entry[2], entry[3]
 
     # -- keys ----------------------------------------------------------------------------
     def _observation_keys(self) -> list[NestedKey]:
@@ -434,3 +540,81 @@ class DroQLoss(SACLoss):
     @out_keys.setter
     def out_keys(self, values):
         self._out_keys = values
+
+
+def make_update_step(
+    loss: DroQLoss,
+    optimizers: torch.optim.Optimizer | Iterable[torch.optim.Optimizer],
+    target_updater: SoftUpdate | None = None,
+    *,
+    compile: bool = False,
+    compile_mode: str | None = None,
+) -> Callable[[TensorDictBase], TensorDictBase]:
+    """One DroQ update as a function of a batch: losses, backward, optimiser steps, soft update.
+
+    The update of AVAIL's inner loop (Algorithm 1: one gradient step of pi_z and Q_z on a
+    batch of B_z; G of them per environment step): zero the gradients, ``loss(batch)``,
+    backward of ``loss_actor + loss_qvalue + loss_alpha``, every optimiser's ``step()``,
+    then ``target_updater.step()`` (tau 0.005 every update, the appendix's target update
+    period 1).
+
+    ``compile=True`` runs everything but the soft update under :func:`torch.compile`
+    (as TorchRL's SOTA SAC script does; the critics are then vmapped, which dynamo traces
+    into the graph). The first calls compile (1-4 minutes on one CPU core for a state
+    update), later calls reuse the graph; a different batch size recompiles. On CPU it did
+    not beat the eager update (``bench/updates.py``, ``droq_m1_compile``), and with K-head
+    networks the data-dependent milestone routing breaks the graph, which made it slower:
+    leave it off on CPU. It is meant for GPUs (``compile_mode="reduce-overhead"`` adds CUDA
+    graphs), not measured here.
+
+    Args:
+        loss: the DroQ loss (in ``train()`` mode: dropout on).
+        optimizers: one optimiser or several (e.g. actor, critic, temperature).
+        target_updater: the :class:`~torchrl.objectives.SoftUpdate` of ``loss``, or ``None``.
+        compile: compile the update with :func:`torch.compile`.
+        compile_mode: ``mode`` of :func:`torch.compile` (``None``: its default).
+
+    Returns:
+        ``step(batch) -> losses``: the detached output of ``loss`` (``loss_actor``,
+        ``loss_qvalue``, ``loss_alpha``, ``alpha``, ``entropy``).
+
+    Example:
+        >>> from torchrl.data import Bounded
+        >>> from avail_torchrl.modules.actor_critic import make_droq_networks
+        >>> nets = make_droq_networks(Bounded(-1.0, 1.0, (2,)), pixel_keys=(), state_dim=3)
+        >>> loss = DroQLoss(nets.actor, nets.qvalue)
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
+        >>> step = make_update_step(loss, optim, SoftUpdate(loss, tau=0.005))
+        >>> n = 4
+        >>> td = TensorDict({"state": torch.randn(n, 3), "action": torch.zeros(n, 2),
+        ...     "next": {"state": torch.randn(n, 3), "reward": torch.ones(n, 1),
+        ...              "done": torch.zeros(n, 1, dtype=torch.bool),
+        ...              "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, batch_size=[n])
+        >>> sorted(step(td).keys())
+        ['alpha', 'entropy', 'loss_actor', 'loss_alpha', 'loss_qvalue']
+    """
+    if isinstance(optimizers, torch.optim.Optimizer):
+        optimizers = [optimizers]
+    optimizers = list(optimizers)
+
+    def update(batch: TensorDictBase) -> TensorDictBase:
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        for opt in optimizers:
+            opt.step()
+        return out.detach()
+
+    if compile:
+        update = torch.compile(update, mode=compile_mode)
+
+    def step(batch: TensorDictBase) -> TensorDictBase:
+        out = update(batch)
+        if target_updater is not None:
+            # outside the compiled graph: SoftUpdate's in-place lerp on target buffers
+            target_updater.step()
+        return out
+
+    return step

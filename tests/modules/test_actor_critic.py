@@ -10,7 +10,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from avail_torchrl.modules.actor_critic import make_droq_networks
-from avail_torchrl.modules.multihead import MilestoneMLP
+from avail_torchrl.modules.multihead import GeometricDropout, MilestoneMLP
 
 from toy_envs import ToyPixelEnv
 
@@ -50,8 +50,8 @@ def test_paper_architecture_at_84():
     assert not any(isinstance(m, (nn.Dropout, nn.LayerNorm)) for m in nets.actor.modules())
     # critic: FC(256, 256) -> FC(1), blocks Linear -> Dropout(0.01) -> LayerNorm -> ReLU
     assert layer_types(nets.qvalue) == [
-        nn.Linear, nn.Dropout, nn.LayerNorm, nn.ReLU,
-        nn.Linear, nn.Dropout, nn.LayerNorm, nn.ReLU,
+        nn.Linear, GeometricDropout, nn.LayerNorm, nn.ReLU,
+        nn.Linear, GeometricDropout, nn.LayerNorm, nn.ReLU,
         nn.Linear,
     ]  # fmt: skip
     assert all(m.p == 0.01 for m in nets.qvalue.modules() if isinstance(m, nn.Dropout))

@@ -1,4 +1,5 @@
-"""MilestoneMLP routing, vmap, gradient isolation; the K-head actor with SACLoss and a Collector."""
+"""MilestoneMLP routing, vmap, gradient isolation, GeometricDropout; K-head actor and critic
+(``actor_critic.make_actor_head`` / ``make_qvalue_head``) with SACLoss and a Collector."""
 
 from __future__ import annotations
 
@@ -6,15 +7,18 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 
+from avail_torchrl.modules.actor_critic import make_actor_head, make_qvalue_head
 from avail_torchrl.modules.multihead import (
+    GeometricDropout,
     MilestoneMLP,
-    make_milestone_actor,
-    make_milestone_qvalue,
+    make_mlp,
+    sparse_dropout_mask,
 )
 from avail_torchrl.modules.task_predictors import NaiveTaskPredictor
 from avail_torchrl.transforms.task_switch import TaskSwitch
@@ -64,10 +68,12 @@ def test_hidden_block_order_is_droq():
     net = MilestoneMLP(4, 1, 2, num_cells=(8, 8), dropout=0.01, layer_norm=True)
     kinds = [type(m).__name__ for m in net.heads[0]]
     assert kinds == [
-        "Linear", "Dropout", "LayerNorm", "ReLU",
-        "Linear", "Dropout", "LayerNorm", "ReLU",
+        "Linear", "GeometricDropout", "LayerNorm", "ReLU",
+        "Linear", "GeometricDropout", "LayerNorm", "ReLU",
         "Linear",
     ]  # fmt: skip
+    # still an nn.Dropout: TorchRL's losses detect it and vmap with randomness="different"
+    assert all(isinstance(m, nn.Dropout) and m.p == 0.01 for m in list(net.heads[0])[1::4])
 
 
 def test_vmap_over_stacked_params_equals_per_head():
@@ -169,10 +175,8 @@ def test_sac_loss_two_critics_gradient_isolation():
     """TorchRL SACLoss (2 vmapped DroQ critics, dropout) on a batch of milestone 2 only."""
     torch.manual_seed(0)
     env = ToyPixelEnv()
-    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16, 16))
-    qvalue = make_milestone_qvalue(
-        K, in_features=6, num_cells=(16, 16), dropout=0.01, layer_norm=True
-    )
+    actor = make_actor_head(env.action_spec, 4, ["state"], (16, 16), num_milestones=K)
+    qvalue = make_qvalue_head(6, ["state", "action"], (16, 16), 0.01, True, num_milestones=K)
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2)
     out = loss(_sac_batch(torch.full((16,), 2)))
     (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
@@ -190,7 +194,7 @@ def test_sac_loss_two_critics_gradient_isolation():
 def test_actor_exploration_modes_route_by_milestone():
     torch.manual_seed(0)
     env = ToyPixelEnv()
-    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16,))
+    actor = make_actor_head(env.action_spec, 4, ["state"], (16,), num_milestones=K)
     state = torch.randn(6, 4)
     milestone = torch.tensor([0, 1, 2, 0, 1, 2])
     td = TensorDict({"state": state, "milestone": milestone}, [6])
@@ -213,7 +217,7 @@ def test_actor_exploration_modes_route_by_milestone():
 def test_actor_in_collector_with_task_switch(mode):
     torch.manual_seed(0)
     env = TransformedEnv(ToyPixelEnv(seed=0), TaskSwitch(NaiveTaskPredictor(K), horizons=3))
-    actor = make_milestone_actor(env.action_spec, K, in_features=4, num_cells=(16,))
+    actor = make_actor_head(env.action_spec, 4, ["state"], (16,), num_milestones=K)
     exploration = ExplorationType.RANDOM if mode == "random" else ExplorationType.DETERMINISTIC
     collector = Collector(
         env,
@@ -239,6 +243,84 @@ def test_actor_in_collector_with_task_switch(mode):
 
 
 def test_value_operator_reads_keys():
-    q = make_milestone_qvalue(K, in_features=6, num_cells=(8,))
+    q = make_qvalue_head(6, ["state", "action"], (8,), num_milestones=K)
     assert isinstance(q, TensorDictModule)
     assert q.in_keys == ["state", "action", "milestone"]
+    assert isinstance(q.module, MilestoneMLP) and q.module.dropout == 0.01  # DroQ default
+
+
+def test_one_milestone_batch_runs_one_head_under_vmap():
+    """SACLoss vmaps critics over stacked params with unbatched data: the single-milestone
+    fast path must be taken inside vmap (one head runs, not all K: K=3 costs what K=1 does)."""
+    torch.manual_seed(0)
+    net = MilestoneMLP(4, 1, K, num_cells=(8, 8), dropout=0.1, layer_norm=True)
+    calls = []
+    for z, head in enumerate(net.heads):
+        head.register_forward_hook(lambda m, i, o, z=z: calls.append(z))
+    stacked = torch.stack([TensorDict.from_module(net)] * 2)
+    x = torch.randn(10, 4)
+
+    def call(p):
+        with p.to_module(net):
+            return net(x, torch.full((10,), 2))
+
+    out = torch.vmap(call, (0,), randomness="different")(stacked)
+    assert out.shape == (2, 10, 1)
+    assert calls == [2]  # vmap traces the function once: head 2 only
+
+
+# -- GeometricDropout ---------------------------------------------------------------------------
+
+
+def test_sparse_mask_has_the_bernoulli_distribution():
+    p, n = 0.01, 400_000
+    torch.manual_seed(0)
+    masks = torch.stack([sparse_dropout_mask(n, p) for _ in range(5)])
+    dropped = masks == 0
+    # values: 0 or the inverted-dropout scale
+    assert torch.all(dropped | torch.isclose(masks, torch.tensor(1 / (1 - p))))
+    total = dropped.numel()
+    sd = (total * p * (1 - p)) ** 0.5
+    assert abs(dropped.sum().item() - total * p) < 5 * sd
+    # uniform over positions (first vs last quarter) and independent (adjacent pairs ~ p^2)
+    quarter = n // 4
+    first, last = dropped[:, :quarter].sum().item(), dropped[:, -quarter:].sum().item()
+    assert abs(first - last) < 5 * (2 * 5 * quarter * p) ** 0.5
+    pairs = (dropped[:, 1:] & dropped[:, :-1]).sum().item()
+    assert abs(pairs - total * p * p) < 5 * (total * p * p) ** 0.5
+    # different draws differ; the element just before the end can be dropped (no edge bias)
+    assert not torch.equal(masks[0], masks[1])
+    small = torch.stack([sparse_dropout_mask(4, 0.25) for _ in range(4000)]) == 0
+    torch.testing.assert_close(small.float().mean(0), torch.full((4,), 0.25), atol=0.03, rtol=0)
+
+
+def test_geometric_dropout_forward_backward_and_modes():
+    torch.manual_seed(0)
+    drop = GeometricDropout(0.1)
+    x = torch.randn(64, 256, requires_grad=True)
+    y = drop(x)
+    kept = y != 0
+    assert 0.05 < 1 - kept.float().mean().item() < 0.15
+    torch.testing.assert_close(y[kept], x[kept] / 0.9)
+    y.sum().backward()
+    # gradient of inverted dropout: the mask itself
+    torch.testing.assert_close(x.grad, kept.float() / 0.9)
+    drop.eval()
+    assert torch.equal(drop(x), x)
+    drop.train()
+    # large p and small tensors take nn.Dropout's path, same semantics
+    assert ((GeometricDropout(0.5)(torch.ones(1000)) == 0).float().mean() - 0.5).abs() < 0.1
+    assert GeometricDropout(0.01)(torch.ones(10)).shape == (10,)
+
+
+def test_geometric_dropout_under_vmap_gives_each_copy_its_own_mask():
+    mlp = make_mlp(8, 1, num_cells=(512,), dropout=0.2)
+    stacked = torch.stack([TensorDict.from_module(mlp)] * 2)
+    x = torch.randn(64, 8)
+
+    def call(p):
+        with p.to_module(mlp):
+            return mlp(x)
+
+    out = torch.vmap(call, randomness="different")(stacked)
+    assert not torch.allclose(out[0], out[1])

@@ -8,7 +8,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from avail_torchrl.modules.actor_critic import make_droq_networks
-from avail_torchrl.objectives.droq import DroQLoss
+from avail_torchrl.objectives.droq import DroQLoss, make_update_step
 
 from toy_envs import toy_transitions
 
@@ -197,8 +197,9 @@ def test_pixels_m_l_one_without_dropout_target_equals_sacloss_on_features():
     assert not torch.allclose(loss.compute_target(td), target)
 
 
-def test_dropout_differs_across_the_two_critics():
-    loss, _ = make_loss(pixels=False, dropout=0.5)
+@pytest.mark.parametrize("deactivate_vmap", [True, False])
+def test_dropout_differs_across_the_two_critics(deactivate_vmap):
+    loss, _ = make_loss(pixels=False, dropout=0.5, deactivate_vmap=deactivate_vmap)
     params = loss.qvalue_network_params
     with torch.no_grad():  # make critic 1 an exact copy of critic 0
         params.data[1].copy_(params.data[0])
@@ -312,3 +313,85 @@ def test_training_reduces_the_critic_loss_on_a_fixed_batch():
         updater.step()
         first = first if first is not None else out["loss_qvalue"].item()
     assert out["loss_qvalue"].item() < first
+
+
+@pytest.mark.parametrize("num_milestones", [None, 3])
+def test_critic_loop_equals_torchrl_vmap(num_milestones):
+    """The default critic loop computes what SACLoss's vmap computes (dropout off), losses
+    and gradients included, for one task and for a mixed K-head batch."""
+    kw = dict(pixels=False, num_milestones=num_milestones, dropout=0.0, layer_norm=True)
+    loop, _ = make_loss(**kw)
+    vmapped, _ = make_loss(**kw, deactivate_vmap=False)
+    assert loop._vmap_qnetworkN0 == loop._qvalue_loop  # the default
+    assert vmapped._vmap_qnetworkN0 != vmapped._qvalue_loop
+    vmapped.load_state_dict(loop.state_dict())
+    td = batch(num_milestones or 1)
+    if num_milestones:
+        td["milestone"] = torch.tensor([0, 2, 1, 2] * (B // 4))
+    td_in = td.select(*loop.qvalue_network.in_keys)
+    for name in ("qvalue_network_params", "target_qvalue_network_params"):
+        a = loop._vmap_qnetworkN0(td_in.clone(), getattr(loop, name))["state_action_value"]
+        b = vmapped._vmap_qnetworkN0(td_in.clone(), getattr(vmapped, name))
+        torch.testing.assert_close(a, b["state_action_value"])
+        assert a.shape == (2, B, 1)
+    outs = []
+    for loss in (loop, vmapped):
+        torch.manual_seed(7)
+        out = loss(td.clone())
+        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        outs.append(out)
+    for key in loop.out_keys:
+        torch.testing.assert_close(outs[0][key], outs[1][key])
+    for (name, p), q in zip(loop.named_parameters(), vmapped.parameters()):
+        assert (p.grad is None) == (q.grad is None), name
+        if p.grad is not None:
+            torch.testing.assert_close(p.grad, q.grad, msg=name)
+
+
+def test_critic_loop_sees_in_place_updates_of_cached_parameters():
+    loss, _ = make_loss(pixels=False, dropout=0.0)
+    reference, _ = make_loss(pixels=False, dropout=0.0, deactivate_vmap=False)
+    td_in = batch().select("state", "action")
+    target = loss.target_qvalue_network_params
+    before = loss._vmap_qnetworkN0(td_in, target)["state_action_value"]
+    with torch.no_grad():  # what SoftUpdate and the optimiser do: in place
+        target.apply(lambda t: t.mul_(0.5))
+    after = loss._vmap_qnetworkN0(td_in, target)["state_action_value"]
+    assert not torch.allclose(before, after)
+    expected = reference._vmap_qnetworkN0(td_in, target)["state_action_value"]
+    torch.testing.assert_close(after, expected)
+    assert loss.__dict__.get("_cache_critic_leaves")
+    loss.to(torch.float64)  # replaces the leaves: the cache must go
+    assert not loss.__dict__.get("_cache_critic_leaves")
+    out = loss._vmap_qnetworkN0(td_in.double(), loss.target_qvalue_network_params)
+    assert out["state_action_value"].dtype == torch.float64
+
+
+def test_make_update_step_takes_one_step_of_everything():
+    loss, _ = make_loss(pixels=True)
+    updater = SoftUpdate(loss, tau=0.005)
+    critic = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=1e-3)
+    actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3)
+    alpha = torch.optim.Adam([loss.log_alpha], lr=1e-3)
+    step = make_update_step(loss, [critic, actor, alpha], updater)
+    online0 = loss.qvalue_network_params.clone()
+    target0 = loss.target_qvalue_network_params.clone()
+    actor0 = loss.actor_network_params.clone()
+    log_alpha0 = loss.log_alpha.detach().clone()
+    out = step(batch())
+    assert set(out.keys()) == set(loss.out_keys)
+    assert all(not v.requires_grad for v in out.values())
+    assert not (loss.qvalue_network_params == online0).all()
+    assert not (loss.actor_network_params == actor0).all()
+    assert loss.log_alpha.detach() != log_alpha0
+    # the soft update ran after the optimisers: target = (1 - tau) target + tau online
+    expected = target0.apply(
+        lambda t, o: 0.995 * t + 0.005 * o, loss.qvalue_network_params.detach()
+    )
+    for key, value in expected.items(True, True):
+        torch.testing.assert_close(loss.target_qvalue_network_params.get(key), value)
+    # gradients are cleared at the start of the next step, not accumulated
+    critic_grads = [p.grad.clone() for p in loss.qvalue_network_params.values(True, True)]
+    step(batch(seed=1))
+    fresh = [p.grad for p in loss.qvalue_network_params.values(True, True)]
+    assert all(not torch.equal(a, b) for a, b in zip(critic_grads, fresh))
