@@ -58,6 +58,7 @@ from utils import (  # noqa: E402
 from avail_torchrl.checkpointing import CheckpointManager, rng_state, set_rng_state  # noqa: E402
 from avail_torchrl.config import ConfigError, make_config  # noqa: E402
 from avail_torchrl.milestones import MilestoneSetError  # noqa: E402
+from avail_torchrl.objectives import make_update_step  # noqa: E402
 from avail_torchrl.plotting import plot_curves, read_scalars  # noqa: E402
 
 
@@ -176,17 +177,12 @@ def main(argv=None) -> Path:
     collector = make_collector(cfg, env, nets.policy, frames, device)
 
     # -- updates ----------------------------------------------------------------------------
+    droq_step = make_update_step(droq.loss, droq.optimizers.values(), droq.target_updater)
+
     def update_policy(z: int) -> dict:
-        batch = buffers.sample_milestone(z).to(device)
-        loss_td = droq.loss(batch)
-        loss = loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]
-        for opt in droq.optimizers.values():
-            opt.zero_grad(set_to_none=True)
-        loss.backward()
-        for opt in droq.optimizers.values():
-            opt.step()
-        droq.target_updater.step()
-        return {k: float(v.detach()) for k, v in loss_td.items() if v.numel() == 1}
+        """One DroQ step of pi_z and Q_z on B_z (VICE rewards recomputed as it samples)."""
+        loss_td = droq_step(buffers.sample_milestone(z).to(device))
+        return {k: float(v) for k, v in loss_td.items() if v.numel() == 1}
 
     def update_classifiers() -> dict:
         """One VICE step of every classifier whose buffer holds data.

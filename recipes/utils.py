@@ -368,10 +368,11 @@ def make_droq(cfg: Config, nets: DroQNetworks, spec: MethodSpec, device) -> DroQ
     if nets.encoder is not None:
         critic_params += list(nets.encoder.parameters())
     lr = cfg.droq.lr
+    # fused Adam: one kernel per step instead of a loop over parameters (~5% of a state update)
     optimizers = {
-        "actor": torch.optim.Adam(actor_params, lr=lr),
-        "critic": torch.optim.Adam(critic_params, lr=lr),
-        "alpha": torch.optim.Adam([loss.log_alpha], lr=lr),
+        "actor": torch.optim.Adam(actor_params, lr=lr, fused=True),
+        "critic": torch.optim.Adam(critic_params, lr=lr, fused=True),
+        "alpha": torch.optim.Adam([loss.log_alpha], lr=lr, fused=True),
     }
     return DroQParts(loss, SoftUpdate(loss, tau=cfg.droq.tau), optimizers)
 
