@@ -296,7 +296,9 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
-def bench_memory(steps: int, capacity: int, utd: int, profile: str) -> dict:
+def bench_memory(
+    steps: int, capacity: int, utd: float, profile: str, overrides: list[str] = ()
+) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_mem_") as tmp:
         cmd = [
             sys.executable,
@@ -312,20 +314,23 @@ def bench_memory(steps: int, capacity: int, utd: int, profile: str) -> dict:
             "milestones.n=20",
             "milestones.n_labelled=0",
             "logger.wandb=disabled",
+            "logger.progress=false",
             f"eval.every={10 * steps}",
             f"checkpoint.every={10 * steps}",
+            *overrides,
         ]
         t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-        )
-        series = []
-        while proc.poll() is None:
-            rss = _rss_mb(proc.pid)
-            if rss is not None:
-                series.append((time.perf_counter() - t0, rss))
-            time.sleep(0.5)
-        err = proc.stderr.read()
+        # stderr to a file: a pipe nobody reads fills up and blocks the run
+        with open(f"{tmp}/stderr.txt", "w+") as err_file:
+            proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err_file)
+            series = []
+            while proc.poll() is None:
+                rss = _rss_mb(proc.pid)
+                if rss is not None:
+                    series.append((time.perf_counter() - t0, rss))
+                time.sleep(0.5)
+            err_file.seek(0)
+            err = err_file.read()
     if proc.returncode != 0 or len(series) < 4:
         return {"skipped": f"recipe failed (rc {proc.returncode}): {err[-600:]}"}
     third = max(1, len(series) // 3)
@@ -336,6 +341,7 @@ def bench_memory(steps: int, capacity: int, utd: int, profile: str) -> dict:
         "steps": steps,
         "capacity_per_milestone": capacity,
         "utd": utd,
+        "overrides": list(overrides),
         "wall_s": series[-1][0],
         "rss_peak_mb": max(r for _, r in series),
         "rss_middle_third_mb": mid,
@@ -374,7 +380,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--collect-profile", default="valve_lite_pixels")
     parser.add_argument("--memory-steps", type=int, default=3000)
     parser.add_argument("--memory-capacity", type=int, default=300, help="fills by ~1k steps")
-    parser.add_argument("--memory-utd", type=int, default=0)
+    parser.add_argument("--memory-utd", type=float, default=0)
+    parser.add_argument(
+        "--memory-overrides", nargs="*", default=[], help="more recipe overrides (key=value)"
+    )
     parser.add_argument("--memory-profile", default="valve_lite")
     parser.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
     args = parser.parse_args(argv)
@@ -420,7 +429,11 @@ def main(argv=None) -> dict:
             print(f"  {prof}: {methods}")
     if "memory" in args.sections:
         res["memory"] = bench_memory(
-            args.memory_steps, args.memory_capacity, args.memory_utd, args.memory_profile
+            args.memory_steps,
+            args.memory_capacity,
+            args.memory_utd,
+            args.memory_profile,
+            args.memory_overrides,
         )
         m = res["memory"]
         if "skipped" in m:

@@ -1,12 +1,17 @@
 """Updates per second: DroQLoss vs TorchRL's SACLoss vs bare PyTorch, same networks and batch.
 
-One update = zero grads, loss forward, backward of the summed losses, one Adam step and the
-soft target update (tau 0.005); the TorchRL rows run it through
-:func:`~avail_torchrl.objectives.droq.make_update_step`. Profiles:
+One update = zero grads, loss forward, backward of the summed losses, one Adam step
+(``fused=True``, as the recipes' optimisers; ``--adam`` picks another) and the soft target
+update (tau 0.005); the TorchRL rows run it through
+:func:`~avail_torchrl.objectives.droq.make_update_step` with a plain TorchRL ``SoftUpdate``
+(as ``recipes/utils.py`` builds it), which ``make_update_step`` steps with one fused lerp.
+Profiles:
 
 - ``state``: state-only networks (state 29, action 22: ValvePickup-v0), batch 256;
 - ``valve_lite``: the lead's ``valve_lite`` recipe: state 15, action 4, K = 3 heads (the
-  batch is one milestone's, as ``sample_milestone`` gives), batch 256;
+  batch is one milestone's, as ``sample_milestone`` gives), batch 128 as the recipe
+  (``recipes/config/valve_lite.yaml``: ``buffer.batch_size`` 128, ``droq.utd`` 2; it was
+  256 here before, which made the fixed per-update overheads weigh less);
 - ``lite48``: the CPU profile of the Lite pixel recipes: 48 x 48 x 6 + state 8, action 4,
   batch 128;
 - ``pixel84``: the paper's networks at 84 x 84 x 6 (two cameras) + state 29, action 22,
@@ -24,10 +29,11 @@ whose dropout layers are ``GeometricDropout``):
   what TorchRL's machinery is compared to (see :func:`bare_step`);
 - ``droq_m1``: :class:`~avail_torchrl.objectives.droq.DroQLoss` with M = L = 1 and its
   defaults (critics evaluated by its loop, ``deactivate_vmap=True``);
-  ``droq_m1_vmap``: the same with TorchRL's vmap over the critics (SACLoss's default, and
-  DroQLoss's before); ``droq_m1_k1``: the K-head profile's sizes with one head;
-  ``droq_m1_compile``: ``make_update_step(..., compile=True)`` (timed after compiling);
-  ``*_fused``: with ``torch.optim.Adam(fused=True)`` (``bare_fused`` is their baseline);
+  ``droq_m1_tdsoft``: the same with TorchRL's own ``SoftUpdate.step`` (per-leaf lerp over
+  tensordicts) instead of the fused one; ``droq_m1_vmap``: with TorchRL's vmap over the
+  critics (SACLoss's default); ``droq_m1_k1``: the K-head profile's sizes with one head;
+  ``droq_m1_compile``: ``make_update_step(..., compile=True)`` (timed after compiling;
+  not in the default methods: compiling takes minutes on one core);
 - ``droq``: DroQLoss with its defaults M = L = 2 (DrQ; state-only: forced to 1);
 - ``sac``: TorchRL's :class:`~torchrl.objectives.SACLoss` (squared error, vmapped critics)
   on the same networks. With pixels, SACLoss cannot share one encoder between actor and
@@ -39,31 +45,31 @@ whose dropout layers are ``GeometricDropout``):
 Goals (issue 6): TorchRL machinery <= 15 % over bare PyTorch (``droq_m1 / bare``), DroQ
 with M = L = 1 <= 1.2 x SAC's update (``droq_m1 / sac``).
 
-Results (``bench/results/updates.json``, ``updates.png``; one CPU thread, medians of
-interleaved updates on a machine shared with two training jobs, so absolute times carry
-+-20 % of load; ratios within one run are what to compare):
+Results (``bench/results/updates.json``, ``updates.png``; one CPU thread, fused Adam,
+medians of interleaved updates (60 per method; 150 for ``valve_lite``) on a 2-core machine
+shared with training jobs (load average 4.4-4.9 during these runs), so absolute times carry
++-20 % of load; ratios within one run are what to compare. ``pixel84`` is kept from the
+earlier run, with torch's default Adam):
 
 ==========  ===============  =========  =======  ======  ===========================
 profile     method           ms/update  vs bare  vs sac  second run (ms, vs bare)
 ==========  ===============  =========  =======  ======  ===========================
-state       bare                  48.5     1.00    0.72  47.6  1.00
-state       droq_m1               53.8     1.11    0.80  51.8  1.09
-state       droq_m1_vmap          67.7     1.39    1.01  71.3  1.50
-state       droq                  54.2     1.12    0.81
-state       sac                   67.0     1.38    1.00  71.6  1.51
-state       droq_m1_compile       58.0     1.20    0.87
-valve_lite  bare                  47.7     1.00    0.67  42.1  1.00
-valve_lite  droq_m1               57.2     1.20    0.80  51.1  1.21
-valve_lite  droq_m1_vmap          73.1     1.53    1.02  63.9  1.52
-valve_lite  droq_m1_k1            52.6     1.10    0.74  40.6  0.97
-valve_lite  sac                   71.4     1.50    1.00  64.7  1.54
-valve_lite  bare_fused            44.5     1.00    0.62
-valve_lite  droq_m1_fused         54.1     1.22    0.76
-lite48      bare                 395.3     1.00    0.30
-lite48      droq_m1              404.2     1.02    0.31
-lite48      droq_m1_vmap         408.6     1.03    0.31
-lite48      droq                 813.2     2.06    0.62
-lite48      sac                 1313.7     3.32    1.00
+state       bare                  43.1     1.00    0.73
+state       droq_m1               46.7     1.08    0.79
+state       droq_m1_vmap          60.1     1.40    1.02
+state       droq                  47.8     1.11    0.81
+state       sac                   58.7     1.36    1.00
+valve_lite  bare                  27.0     1.00    0.66  27.1  1.00
+valve_lite  droq_m1               32.0     1.19    0.78  32.1  1.19
+valve_lite  droq_m1_tdsoft        33.3     1.23    0.81  33.1  1.22
+valve_lite  droq_m1_vmap          40.5     1.50    0.99  42.1  1.56
+valve_lite  droq_m1_k1            30.9     1.14    0.75  33.0  1.22
+valve_lite  sac                   41.1     1.52    1.00  41.4  1.53
+lite48      bare                 594.6     1.00    0.32
+lite48      droq_m1              595.3     1.00    0.32
+lite48      droq_m1_vmap         597.7     1.01    0.32
+lite48      droq                1194.2     2.01    0.64
+lite48      sac                 1865.5     3.14    1.00
 pixel84     bare                3710.9     1.00    0.31
 pixel84     droq_m1             3708.3     1.00    0.31
 pixel84     droq_m1_vmap        3692.8     1.00    0.31
@@ -71,30 +77,60 @@ pixel84     droq                7397.6     1.99    0.61
 pixel84     sac                12080.0     3.26    1.00
 ==========  ===============  =========  =======  ======  ===========================
 
-Both goals are met on CPU: ``droq_m1 / bare`` 1.09-1.11 (state), 1.00-1.02 (pixels);
-``droq_m1 / sac`` 0.31-0.80. With K = 3 heads (``valve_lite``) the baseline is a bare
-update of one head, and DroQ is 1.20x it (1.10x, 0.97x with one head). Before these
-changes (same machine, earlier run) DroQ with vmapped critics and ``nn.Dropout`` was 1.24x
-bare on ``state``; ``droq_m1_vmap`` is now 1.4-1.5x because ``bare`` got faster too
-(``GeometricDropout``, which vmap cannot use). The GPU goal (160 updates/s at paper scale
-on one H100) is not measured: this task had no GPU.
+The 15 % goal is met for state networks (1.08) and pixels (1.00); DroQ is 0.31-0.81 x
+SAC's update everywhere. For ``valve_lite`` (K = 3, batch 128) it is not reliably met:
+``droq_m1`` was 1.16-1.24 x bare over five interleaved runs (the two above, a third with
+300 updates of bare / droq_m1 / droq_m1_k1: 1.24, 1.17 for K = 1; two with 150:
+1.17, 1.16). What is left is no longer the K heads: the same networks with one head
+(``droq_m1_k1``) were 1.11-1.22 x in the same runs. An interleaved run of HEAD's DroQLoss
+against this one (120 updates each, batch 128): K = 3 36.6 -> 34.0 ms, K = 1 34.2 -> 33.2
+ms, bare 27.5 ms, so K = 3's extra cost over K = 1 went from 2.4 to 0.8 ms, and from 3-5 ms
+at batch 256 before.
 
-Findings. The state-profile overhead over ``bare`` was not compute: with the old vmapped
-critics the op-level profiler counted about as much aten time for DroQ as for ``bare``;
-the 1.16-1.24x was Python around them: ``vmap`` + ``to_module`` + tensordict batching
-(~1.8 ms per critic forward+backward here) and LayerNorm's vmap decomposition.
-DroQLoss now loops over the two critics, swapping the stacked parameters' slices into the
-module directly (``_qvalue_loop``; TorchRL's own ``deactivate_vmap`` pseudo-vmap and
-``torch.func.functional_call`` were slower). Separately, ``aten::bernoulli_`` (dropout
-masks, ~1 ms per 2 x 256 x 256) was the largest non-matmul op; ``GeometricDropout`` draws
-the same masks from ~p n geometric gaps (0.13 ms). K = 3 heads take the one-milestone
-fast path inside vmap and in the loop (one head runs: tested); K = 3 still costs 3-5 ms
-more than K = 1 (4.6 and 10.5 in the two runs above, 2.8 and 4.0 in two interleaved
-K = 3 / K = 1 runs), the same with vmap, all of it Python per parameter leaf: the soft
-update of every head's targets, TorchRL's ``to_module`` of the actor (a no-op swap of the
-actor's own parameters), tensordict iteration, per-call routing. ``torch.compile`` of the update works on CPU (K = 1:
-compiles in ~1.5-4 min) but did not beat the eager loop here; with K heads the
-data-dependent routing breaks the graph and it was slower: keep it off on CPU.
+Findings, K heads. The K = 3 surplus was Python per parameter leaf and per head call: (1)
+TorchRL's ``SoftUpdate.step`` iterates its tensordicts and lerps leaf by leaf, for every
+head's targets (2 x 30 stacked leaves): ``make_update_step`` now steps a plain
+``SoftUpdate`` with one ``torch._foreach_lerp_`` over cached flat lists, exactly the same
+update of every head (idle heads too: their targets may still lag their online weights,
+so restricting the update to the batch's heads would change the targets; it would save
+~0.2 ms more, not worth it); ``droq_m1_tdsoft`` is the difference (~1 ms here; 3.8 ms under
+cProfile). (2) SACLoss swaps ``actor_network_params`` into the actor (``to_module``) for
+both actor calls although they are the actor's own parameters; DroQLoss skips the swap
+while the module holds exactly those leaves. (3) every MilestoneMLP call checked its rows
+with a host sync (8 per update), and the critic loop sliced and swapped in all three heads'
+leaves: DroQLoss now checks the batch's milestone once, pins the heads to it
+(``single_milestone``), indexes the temperature with a number and swaps in only that head's
+critic leaves. (4) tensordict's ``get_dist`` walks every submodule (every head's layers) to
+find the distribution module: the actor of ``make_droq_networks`` finds it once.
+Tested: the fused update equals TorchRL's for every head after N steps; the one-milestone
+fast paths give SACLoss's routed losses and gradients.
+
+Findings, the rest (K = 1 too, ~3-5 ms per update at batch 128): TorchRL's actor path
+(``get_dist`` through two TensorDictModules and a TensorDictSequential, ``TanhNormal``
+construction with its bound checks, ``SafeTanh``'s autograd Function, which calls
+``inspect.signature`` on every call, ``rsample_and_log_prob`` via ``Independent``) costs
+~0.5 ms more per call than the written-out TanhNormal, twice per update; the rest is spread
+over ~1,000 more Python calls per update than the bare loop (tensordict ``select`` /
+``expand`` / ``clone`` / ``exclude``, key lookups, the value estimator, TD-error for
+priorities), each a few microseconds, and that share grows with the machine's load. The op
+counts and aten time of the two are equal (torch profiler). Closing it would mean writing
+the actor distribution and the loss without TorchRL's modules, i.e. re-implementing
+SACLoss, which this benchmark is meant to avoid.
+
+Findings, earlier (state profile). The state-profile overhead over ``bare`` was not
+compute: with the old vmapped critics the op-level profiler counted about as much aten
+time for DroQ as for ``bare``; the 1.16-1.24x was Python around them: ``vmap`` +
+``to_module`` + tensordict batching (~1.8 ms per critic forward+backward here) and
+LayerNorm's vmap decomposition. DroQLoss loops over the two critics, swapping the stacked
+parameters' slices into the module directly (``_qvalue_loop``; TorchRL's own
+``deactivate_vmap`` pseudo-vmap and ``torch.func.functional_call`` were slower).
+Separately, ``aten::bernoulli_`` (dropout masks, ~1 ms per 2 x 256 x 256) was the largest
+non-matmul op; ``GeometricDropout`` draws the same masks from ~p n geometric gaps (0.13
+ms). ``torch.compile`` of the update works on CPU (K = 1: compiles in ~1.5-4 min; earlier
+run, default Adam: 58.0 ms, 1.20 x bare on ``state``) but did not beat the eager loop here;
+with K heads the data-dependent routing breaks the graph and it was slower: keep it off on
+CPU. The GPU goal (160 updates/s at paper scale on one H100) is not measured: this task
+had no GPU.
 
 Usage::
 
@@ -134,15 +170,14 @@ PROFILES = {
     "state": {
         "image": None, "state": 29, "action": 22, "batch": 256, "milestones": None,
         "iters": 60,
-        "methods": ("bare", "droq_m1", "droq_m1_vmap", "droq", "sac", "droq_m1_compile"),
+        # droq_m1_compile: compiling takes minutes on one core; run it with --methods
+        "methods": ("bare", "droq_m1", "droq_m1_vmap", "droq", "sac"),
     },
+    # batch 128 and UTD 2: recipes/config/valve_lite.yaml
     "valve_lite": {
-        "image": None, "state": 15, "action": 4, "batch": 256, "milestones": 3,
-        "iters": 60,
-        "methods": (
-            "bare", "droq_m1", "droq_m1_vmap", "droq_m1_k1", "sac", "bare_fused",
-            "droq_m1_fused",
-        ),
+        "image": None, "state": 15, "action": 4, "batch": 128, "milestones": 3,
+        "iters": 150,
+        "methods": ("bare", "droq_m1", "droq_m1_tdsoft", "droq_m1_vmap", "droq_m1_k1", "sac"),
     },
     "lite48": {
         "image": 48, "state": 8, "action": 4, "batch": 128, "milestones": None,
@@ -154,8 +189,8 @@ PROFILES = {
     },
 }  # fmt: skip
 METHODS = (
-    "bare", "droq_m1", "droq_m1_vmap", "droq_m1_k1", "droq", "sac", "droq_m1_compile",
-    "bare_fused", "droq_m1_fused",
+    "bare", "droq_m1", "droq_m1_tdsoft", "droq_m1_vmap", "droq_m1_k1", "droq", "sac",
+    "droq_m1_compile",
 )  # fmt: skip
 TAU, GAMMA, LR = 0.005, 0.99, 3e-4
 
@@ -191,8 +226,17 @@ def make_nets(p: dict, milestones: int | None = None):
     )
 
 
+class TorchRLSoftUpdate(SoftUpdate):
+    """TorchRL's SoftUpdate stepped by its own ``step`` (a subclass, so that
+    :func:`make_update_step` does not replace it with the fused lerp): ``droq_m1_tdsoft``."""
+
+    def step(self) -> None:
+        super().step()
+
+
 def make_adam(params, adam: str) -> torch.optim.Optimizer:
-    """Adam 3e-4; ``adam`` picks torch's implementation (the same for every method)."""
+    """Adam 3e-4; ``adam`` picks torch's implementation (the same for every method; the
+    recipes' is ``fused``)."""
     kwargs = {"foreach": {"foreach": True}, "fused": {"fused": True}}.get(adam, {})
     return torch.optim.Adam(params, lr=LR, **kwargs)
 
@@ -221,8 +265,10 @@ def torchrl_step(p: dict, method: str, adam: str):
             deactivate_vmap=not method.endswith("_vmap"),
         )
     loss.make_value_estimator(gamma=GAMMA)
-    updater = SoftUpdate(loss, tau=TAU)
-    optim = make_adam(loss.parameters(), "fused" if method.endswith("_fused") else adam)
+    # as recipes/utils.py make_droq: a plain SoftUpdate, which make_update_step steps with
+    # one fused lerp; droq_m1_tdsoft keeps TorchRL's per-leaf step
+    updater = (TorchRLSoftUpdate if method.endswith("_tdsoft") else SoftUpdate)(loss, tau=TAU)
+    optim = make_adam(loss.parameters(), adam)
     # the same update for SACLoss (make_update_step only calls loss(batch))
     return make_update_step(loss, optim, updater, compile=method.endswith("_compile"))
 
@@ -310,7 +356,7 @@ def bench_profile(p: dict, iters: int, warmup: int, methods, adam: str) -> dict:
     steps = {}
     for m in methods:
         if m.startswith("bare"):
-            steps[m] = bare_step(p, "fused" if m.endswith("_fused") else adam)
+            steps[m] = bare_step(p, adam)
         else:
             steps[m] = torchrl_step(p, m, adam)
     for m, step in steps.items():
@@ -348,15 +394,19 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=None, help="timed updates per method")
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--adam", choices=("default", "foreach", "fused"), default="default")
+    p.add_argument(
+        "--adam", choices=("default", "foreach", "fused"), default="fused",
+        help="torch.optim.Adam implementation for every method (recipes: fused)",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=RESULTS / "updates.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     results = {"threads": args.threads, "device": "cpu", "adam": args.adam, "profiles": {}}
-    if args.out.exists():  # keep the profiles not rerun
+    if args.out.exists():  # keep the profiles not rerun (each says its Adam)
         old = json.loads(args.out.read_text())
-        if old.get("adam", "default") == args.adam:
-            results["profiles"] = old.get("profiles", {})
+        for name, prof in old.get("profiles", {}).items():
+            prof["config"].setdefault("adam", old.get("adam", "default"))
+            results["profiles"][name] = prof
     header = (
         f"{'profile':11s}{'method':17s}{'ms/update':>10s}{'updates/s':>10s}"
         f"{'vs bare':>9s}{'vs sac':>8s}"
@@ -369,10 +419,8 @@ def main() -> None:
         warmup = args.warmup if prof["image"] is None else min(args.warmup, 1)
         res = bench_profile(prof, iters, warmup, methods, args.adam)
         for m, r in res.items():
-            # fused-Adam rows against the fused-Adam bare loop
-            base = "bare_fused" if m.endswith("_fused") and "bare_fused" in res else "bare"
-            if base in res:
-                r["ratio_vs_bare"] = r["ms_per_update"] / res[base]["ms_per_update"]
+            if "bare" in res:
+                r["ratio_vs_bare"] = r["ms_per_update"] / res["bare"]["ms_per_update"]
             if "sac" in res:
                 r["ratio_vs_sac"] = r["ms_per_update"] / res["sac"]["ms_per_update"]
             print(
@@ -382,7 +430,8 @@ def main() -> None:
                 flush=True,
             )
         config = {k: v for k, v in prof.items() if k != "methods"}
-        results["profiles"][name] = {"config": config | {"iters": iters}, "methods": res}
+        config |= {"iters": iters, "adam": args.adam}
+        results["profiles"][name] = {"config": config, "methods": res}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))
     plot(results, args.out.with_suffix(".png"))

@@ -39,7 +39,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    NormalParamExtractor,
+    ProbabilisticTensorDictModule,
+    TensorDictModule,
+    TensorDictSequential,
+)
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, TensorSpec
@@ -199,6 +205,25 @@ def make_actor_head(
     return _probabilistic_actor(module, action_spec, action_key)
 
 
+class _ProbabilisticActor(ProbabilisticActor):
+    """A :class:`~torchrl.modules.ProbabilisticActor` that finds its distribution module once.
+
+    tensordict's ``build_dist_from_params`` (run by every ``get_dist``, i.e. twice per DroQ
+    update) lists all submodules to find the last probabilistic one; with K heads that is
+    a walk over every head's layers per call. The module is fixed once built, so it is found
+    on the first call and kept (outside ``_modules``; deep copies remap it).
+    """
+
+    def build_dist_from_params(self, tensordict: TensorDictBase):
+        dest = self.__dict__.get("_dist_module")
+        if dest is None:
+            modules = [m for m in self.modules() if isinstance(m, ProbabilisticTensorDictModule)]
+            if not modules:
+                return super().build_dist_from_params(tensordict)
+            dest = self.__dict__["_dist_module"] = modules[-1]
+        return dest.get_dist(tensordict)
+
+
 def _probabilistic_actor(
     module: nn.Module, action_spec: TensorSpec, action_key: NestedKey
 ) -> ProbabilisticActor:
@@ -206,7 +231,7 @@ def _probabilistic_actor(
         low, high = action_spec.space.low, action_spec.space.high
     else:
         low, high = -1.0, 1.0
-    return ProbabilisticActor(
+    return _ProbabilisticActor(
         module=module,
         in_keys=["loc", "scale"],
         out_keys=[action_key],

@@ -29,6 +29,10 @@ Design notes (why it is built this way):
      every head runs on every row and the output of the row's head is gathered
      (K x the compute; gradients of the other heads are exact zeros).
 
+  Path 1 costs one host sync per call; a caller that already knows the batch is one
+  milestone's (a loss calls the actor and critics 6-8 times on rows of one batch) says so
+  once with :func:`single_milestone`, and the heads skip the check.
+
 * Hidden blocks are Linear -> Dropout -> LayerNorm -> activation, the DroQ order (Hiraoka
   et al. 2021), which is also what :class:`torchrl.modules.MLP` builds from ``dropout`` and
   ``norm_class`` (:func:`make_mlp`). The dropout layers are :class:`GeometricDropout`: the
@@ -38,8 +42,9 @@ Design notes (why it is built this way):
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
@@ -50,6 +55,7 @@ __all__ = [
     "GeometricDropout",
     "MilestoneMLP",
     "make_mlp",
+    "single_milestone",
     "sparse_dropout_mask",
 ]
 
@@ -243,6 +249,9 @@ class MilestoneMLP(nn.Module):
             layer_norm=self.layer_norm,
         )
 
+    #: The head every call runs while inside :func:`single_milestone` (``None``: route).
+    milestone_hint: int | None = None
+
     def head_parameters(self, milestone: int):
         """Parameters of one head (e.g. for a per-milestone optimiser or logging)."""
         return self.heads[milestone].parameters()
@@ -253,6 +262,9 @@ class MilestoneMLP(nn.Module):
             raise TypeError("MilestoneMLP.forward expects (features..., milestone)")
         *features, milestone = inputs
         x = features[0] if len(features) == 1 else torch.cat(features, dim=-1)
+        if self.milestone_hint is not None:
+            # the caller checked that every row is this milestone's (single_milestone)
+            return self.heads[self.milestone_hint](x)
         if isinstance(milestone, int):
             return self._run_head(milestone, x)
         milestone = self._align_milestone(milestone, x)
@@ -315,3 +327,44 @@ class MilestoneMLP(nn.Module):
             f"num_milestones={self.num_milestones}, num_cells={self.num_cells}, "
             f"dropout={self.dropout}, layer_norm={self.layer_norm}"
         )
+
+
+@contextlib.contextmanager
+def single_milestone(modules: Sequence[MilestoneMLP], milestone: int | None) -> Iterator[None]:
+    """Inside the block, every call of ``modules`` runs the head of ``milestone``.
+
+    For a caller that has checked that all rows it will pass are ``milestone``'s (e.g. a
+    loss on a batch of one buffer B_z: one check per batch instead of one host sync per
+    head call). The outputs equal those of the routed call on such rows; rows of other
+    milestones would get the wrong head, so the check is the caller's. ``None`` leaves
+    routing on. Not for use inside ``torch.compile``. The pin is an attribute of the
+    modules: another thread calling the same modules meanwhile (e.g. a threaded collector
+    sharing the policy) would be pinned too; the recipes collect in the same thread.
+
+    Args:
+        modules: the :class:`MilestoneMLP` modules to pin.
+        milestone: the milestone of every row, or ``None``.
+
+    Example:
+        >>> net = MilestoneMLP(in_features=4, out_features=2, num_milestones=3, num_cells=(8,))
+        >>> x, z = torch.randn(5, 4), torch.full((5,), 2)
+        >>> with single_milestone([net], 2):
+        ...     y = net(x, z)
+        >>> torch.equal(y, net(x, z))
+        True
+    """
+    if milestone is None:
+        yield
+        return
+    milestone = int(milestone)
+    for m in modules:
+        if not 0 <= milestone < m.num_milestones:
+            raise IndexError(f"milestone {milestone} out of range for {m.num_milestones} heads")
+    saved = [m.milestone_hint for m in modules]
+    for m in modules:
+        m.milestone_hint = milestone
+    try:
+        yield
+    finally:
+        for m, hint in zip(modules, saved):
+            m.milestone_hint = hint

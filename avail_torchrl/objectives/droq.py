@@ -22,6 +22,7 @@ temperatures.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -31,12 +32,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives.sac import compute_rsample_log_prob
 from torchrl.objectives.utils import _vmap_func, distance_loss
 
+from avail_torchrl.modules.multihead import MilestoneMLP, single_milestone
 from avail_torchrl.transforms.random_shift import DEFAULT_PAD, random_shift
 
-__all__ = ["DroQLoss", "make_update_step"]
+__all__ = ["DroQLoss", "FusedSoftUpdate", "fused_soft_update_", "make_update_step"]
 
 
 class DroQLoss(SACLoss):
@@ -91,7 +95,14 @@ class DroQLoss(SACLoss):
     faster per state update than vmap, and their dropout layers are
     :class:`~avail_torchrl.modules.multihead.GeometricDropout` (built by
     :func:`~avail_torchrl.modules.actor_critic.make_qvalue_head`). The loss math does not
-    change with either. :func:`make_update_step` wraps one update, optionally compiled.
+    change with either. :func:`make_update_step` wraps one update, optionally compiled, and
+    steps a plain :class:`~torchrl.objectives.SoftUpdate` with one fused lerp
+    (:func:`fused_soft_update_`, the same update). On a batch of one milestone (checked once
+    per call) the K-head networks are pinned to its head
+    (:func:`~avail_torchrl.modules.multihead.single_milestone`), the temperature is indexed
+    by a number and only that head's critic leaves are swapped in; SACLoss's ``to_module``
+    of the actor's own parameters is skipped (:meth:`_actor_params_context`). Results equal
+    the routed ones (tested).
 
     Dropout is on while the loss is in ``train()`` mode (the default). ``loss.eval()``
     switches it off in the critics and their targets: unlike SACLoss, whose functional
@@ -230,7 +241,9 @@ class DroQLoss(SACLoss):
             else:
                 self.register_parameter("log_alpha", nn.Parameter(log_alpha))
         # Index into log_alpha for the rows being processed (set inside forward only).
-        self._alpha_index: Tensor | None = None
+        self._alpha_index: Tensor | int | None = None
+        # The milestone of every row of the batch in forward, when it is one (else None).
+        self._batch_milestone: int | None = None
         self._in_keys = None
 
     def train(self, mode: bool = True) -> DroQLoss:
@@ -333,9 +346,35 @@ class DroQLoss(SACLoss):
             per_net = None
             if not any(leaf.requires_grad for leaf in leaves):
                 per_net = list(zip(*(leaf.unbind(0) for leaf in leaves)))
+            heads = [self._critic_head_of(key) for key in keys]
             # ``params`` itself is kept so that its id cannot be reused by another object
-            entry = cache[id(params)] = (params, slots, leaves, per_net)
-        return entry[1], entry[2], entry[3]
+            entry = cache[id(params)] = (params, slots, leaves, per_net, heads, {})
+        z = self._batch_milestone
+        heads, subsets = entry[4], entry[5]
+        if z is None or all(h is None for h in heads):
+            return entry[1], entry[2], entry[3]
+        # Pinned to head z (single_milestone): the other heads are not called, so their
+        # leaves need neither slicing nor swapping in (a third of the work with K = 3).
+        sub = subsets.get(z)
+        if sub is None:
+            keep = [i for i, h in enumerate(heads) if h is None or h == z]
+            _, slots, leaves, per_net = entry[:4]
+            sub = subsets[z] = (
+                [slots[i] for i in keep],
+                [leaves[i] for i in keep],
+                None if per_net is None else [tuple(v[i] for i in keep) for v in per_net],
+            )
+        return sub
+
+    def _critic_head_of(self, key: tuple[str, ...]) -> int | None:
+        """The head ``j`` of a :class:`MilestoneMLP` whose ``heads.j`` holds the critic leaf
+        at ``key``, or ``None`` for a leaf outside any head."""
+        module = self.qvalue_network
+        for part, nxt in zip(key[:-2], key[1:-1]):
+            if isinstance(module, MilestoneMLP) and part == "heads":
+                return int(nxt)
+            module = module.get_submodule(part)
+        return None
 
     # -- keys ----------------------------------------------------------------------------
     def _observation_keys(self) -> list[NestedKey]:
@@ -425,9 +464,14 @@ class DroQLoss(SACLoss):
             return target.mean(0)
 
     # -- temperature ---------------------------------------------------------------------
-    def _milestone_index(self, tensordict: TensorDictBase, trailing: int = 0) -> Tensor | None:
+    def _milestone_index(
+        self, tensordict: TensorDictBase, trailing: int = 0
+    ) -> Tensor | int | None:
         if self.num_milestones is None or self.num_milestones <= 1:
             return None
+        if self._batch_milestone is not None:
+            # one milestone's batch: its temperature broadcasts (no gather per row)
+            return self._batch_milestone
         milestone = tensordict.get(self.tensor_keys.milestone).long()
         if milestone.shape != tensordict.batch_size:
             milestone = milestone.reshape(tensordict.batch_size)
@@ -450,6 +494,106 @@ class DroQLoss(SACLoss):
         if self._alpha_index is not None:
             log_alpha = log_alpha[self._alpha_index]
         return -log_alpha * (log_prob + self.target_entropy)
+
+    # -- milestone routing ------------------------------------------------------------------
+    def _milestone_mlps(self) -> list[MilestoneMLP]:
+        """The K-head modules of the actor and critic (cached: modules are not replaced)."""
+        mlps = self.__dict__.get("_milestone_mlps_list")
+        if mlps is None:
+            nets = (self.actor_network, self.qvalue_network)
+            mlps = [m for net in nets for m in net.modules() if isinstance(m, MilestoneMLP)]
+            self.__dict__["_milestone_mlps_list"] = mlps
+        return mlps
+
+    def _single_batch_milestone(self, tensordict: TensorDictBase) -> int | None:
+        """The milestone of every row when the batch is one milestone's, else ``None``.
+
+        The usual batch comes from one buffer B_z. Checked once here (one host sync), it
+        pins the K-head networks to that head for the whole loss
+        (:func:`~avail_torchrl.modules.multihead.single_milestone`; they would otherwise check
+        on each of their 6-8 calls) and indexes the temperature with a number. Mixed or
+        out-of-range batches, and compiled code, keep per-row routing (and its errors).
+        """
+        has_heads = bool(self._milestone_mlps())
+        if not has_heads and (self.num_milestones is None or self.num_milestones <= 1):
+            return None
+        if torch.compiler.is_compiling():
+            return None
+        milestone = tensordict.get(self.tensor_keys.milestone, None)
+        if milestone is None or milestone.numel() == 0:
+            return None
+        lo, hi = torch.stack(torch.aminmax(milestone.reshape(-1).long())).tolist()
+        k = [m.num_milestones for m in self._milestone_mlps()]
+        if self.num_milestones is not None and self.num_milestones > 1:
+            k.append(self.num_milestones)
+        if lo != hi or not 0 <= lo < min(k):
+            return None
+        return lo
+
+    # -- actor -----------------------------------------------------------------------------
+    def _actor_params_context(self):
+        """``actor_network_params.to_module(actor_network)``, or nothing when it is a no-op.
+
+        SACLoss swaps ``actor_network_params`` into the actor for every actor call. Its
+        parameters are the actor module's own (no target actor, no expansion), so the swap
+        only costs the iteration over every head's leaves (~0.6 ms per call with K = 3
+        here); it is skipped while each of the module's slots holds exactly its leaf.
+        """
+        if torch.compiler.is_compiling():
+            return self.actor_network_params.to_module(
+                self.actor_network, preserve_module_state=False
+            )
+        slots = self.__dict__.get("_cache_actor_slots")
+        if slots is None:
+            slots = []
+            for key, leaf in self.actor_network_params.items(True, True):
+                key = (key,) if isinstance(key, str) else key
+                module = self.actor_network.get_submodule(".".join(key[:-1]))
+                name = key[-1]
+                store = module._parameters if name in module._parameters else module._buffers
+                slots.append((store, name, leaf))
+            self.__dict__["_cache_actor_slots"] = slots
+        if all(store.get(name) is leaf for store, name, leaf in slots):
+            return contextlib.nullcontext()
+        return self.actor_network_params.to_module(self.actor_network, preserve_module_state=False)
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
+        """SACLoss's actor loss, without the actor's no-op parameter swap."""
+        weights = self._maybe_get_priority_weight(tensordict)
+        with set_exploration_type(ExplorationType.RANDOM), self._actor_params_context():
+            dist = self.actor_network.get_dist(tensordict)
+            a_reparm, log_prob = compute_rsample_log_prob(dist)
+        td_q = tensordict.select(*self.qvalue_network.in_keys, strict=False)
+        td_q.set(self.tensor_keys.action, a_reparm)
+        td_q = self._vmap_qnetworkN0(td_q, self._cached_detached_qvalue_params)
+        min_q = td_q.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
+        if log_prob.shape != min_q.shape:
+            raise RuntimeError(f"Losses shape mismatch: {log_prob.shape} and {min_q.shape}")
+        loss_actor = self._alpha * log_prob - min_q
+        loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
+        return loss_actor, {"log_prob": log_prob.detach()}
+
+    def _compute_target_v2(self, tensordict: TensorDictBase) -> Tensor:
+        """SACLoss's SAC-v2 target, without the actor's no-op parameter swap.
+
+        ``skip_done_states=True`` uses SACLoss's own implementation.
+        """
+        if self.skip_done_states:
+            return super()._compute_target_v2(tensordict)
+        tensordict = tensordict.clone(False)
+        with torch.no_grad():
+            with set_exploration_type(ExplorationType.RANDOM), self._actor_params_context():
+                next_td = tensordict.get("next").copy()
+                next_dist = self.actor_network.get_dist(next_td)
+                next_action, next_log_prob = compute_rsample_log_prob(next_dist)
+                next_td.set(self.tensor_keys.action, next_action)
+            next_td = self._vmap_qnetworkN0(next_td, self.target_qvalue_network_params)
+            value = next_td.get(self.tensor_keys.state_action_value)
+            if value.shape[-next_log_prob.ndim :] != next_log_prob.shape:
+                next_log_prob = next_log_prob.unsqueeze(-1)
+            value = (value - self._alpha * next_log_prob).min(0)[0]
+            tensordict.set(("next", self.value_estimator.tensor_keys.value), value)
+            return self.value_estimator.value_estimate(tensordict).squeeze(-1)
 
     # -- losses ----------------------------------------------------------------------------
     def qvalue_loss(
@@ -480,6 +624,18 @@ class DroQLoss(SACLoss):
         if tensordict.ndim != 1:
             # Replay-buffer batches are flat; keep the [M, B] / [L, B] bookkeeping simple.
             tensordict = tensordict.reshape(-1)
+        milestone = self._single_batch_milestone(tensordict)
+        if milestone is None:
+            return self._forward(tensordict)
+        self._batch_milestone = milestone
+        try:
+            with single_milestone(self._milestone_mlps(), milestone):
+                return self._forward(tensordict)
+        finally:
+            self._batch_milestone = None
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The body of :meth:`forward` on a flat batch."""
         num = self.num_augmentations
         target = self.compute_target(tensordict)
 
@@ -556,7 +712,9 @@ def make_update_step(
     batch of B_z; G of them per environment step): zero the gradients, ``loss(batch)``,
     backward of ``loss_actor + loss_qvalue + loss_alpha``, every optimiser's ``step()``,
     then ``target_updater.step()`` (tau 0.005 every update, the appendix's target update
-    period 1).
+    period 1). A plain :class:`~torchrl.objectives.SoftUpdate` (whose ``step`` is not
+    overridden) is stepped by :func:`fused_soft_update_` instead: the same update of the
+    same parameters, in one fused call (see :class:`FusedSoftUpdate`).
 
     ``compile=True`` runs everything but the soft update under :func:`torch.compile`
     (as TorchRL's SOTA SAC script does; the critics are then vmapped, which dynamo traces
@@ -597,6 +755,13 @@ def make_update_step(
     if isinstance(optimizers, torch.optim.Optimizer):
         optimizers = [optimizers]
     optimizers = list(optimizers)
+    soft_step = None
+    if target_updater is not None:
+        soft_step = target_updater.step
+        if type(target_updater).step is SoftUpdate.step:
+            # TorchRL's own SoftUpdate: the same lerp of the same pairs in one fused call
+            def soft_step():
+                fused_soft_update_(target_updater)
 
     def update(batch: TensorDictBase) -> TensorDictBase:
         for opt in optimizers:
@@ -612,9 +777,87 @@ def make_update_step(
 
     def step(batch: TensorDictBase) -> TensorDictBase:
         out = update(batch)
-        if target_updater is not None:
+        if soft_step is not None:
             # outside the compiled graph: SoftUpdate's in-place lerp on target buffers
-            target_updater.step()
+            soft_step()
         return out
 
     return step
+
+
+def _soft_update_pairs(updater: SoftUpdate) -> tuple[list[Tensor], list[Tensor]]:
+    """The flat lists (targets, sources) that ``updater.step()`` lerps, cached on the loss.
+
+    The pairs are those of TorchRL's :meth:`SoftUpdate.step`: every leaf of the updater's
+    ``_sources`` (the source parameters that have a distinct target, as ``init_`` selected
+    them) with the leaf of ``_targets`` under the same key prefixed by ``target_``. The
+    cache lives in the loss's ``__dict__`` under a ``_cache`` name, so that LossModule's
+    ``_erase_cache`` drops it whenever ``.to()`` / ``_apply`` may replace leaves; the
+    optimiser and the update itself change the leaves in place, which keeps the lists valid.
+    """
+    loss = updater.loss_module
+    cache = loss.__dict__.setdefault("_cache_soft_update_pairs", {})
+    entry = cache.get(id(updater))
+    if entry is None or entry[0] is not updater:
+        sources, targets = updater._sources, updater._targets
+        src_list, tgt_list = [], []
+        for key, source in sources.items(True, True):
+            key = (key,) if isinstance(key, str) else key
+            target = targets.get(("target_" + key[0], *key[1:]))
+            if target.requires_grad:
+                raise RuntimeError("the target parameter is part of a graph.")
+            # the tensors themselves, not ``.data`` aliases: a later ``p.data = ...`` (lazy
+            # initialisation) changes what they hold, not which tensors they are
+            src_list.append(source)
+            tgt_list.append(target)
+        # the updater is kept so that its id cannot be reused by another object
+        entry = cache[id(updater)] = (updater, tgt_list, src_list)
+    return entry[1], entry[2]
+
+
+def fused_soft_update_(updater: SoftUpdate) -> None:
+    """Step a :class:`~torchrl.objectives.SoftUpdate` in one ``torch._foreach_lerp_`` call.
+
+    Exactly TorchRL's update, target <- target + (1 - eps) (source - target) for every
+    pair ``updater.step()`` updates (every head's critic targets with K-head critics: an
+    idle head's online weights did not move, but its target may still lag them, so it is
+    updated too), with TorchRL's weight ``1 - eps``. TorchRL's ``step`` iterates its
+    tensordicts and calls ``lerp_`` per leaf (about 3 ms per update for the 2 x 3 heads of
+    ``valve_lite`` on one CPU core, ``bench/updates.py``); this reuses cached flat lists
+    (:func:`_soft_update_pairs`) and one fused kernel.
+
+    Args:
+        updater: an initialised :class:`~torchrl.objectives.SoftUpdate` of a loss module.
+    """
+    if not updater.initialized:
+        raise RuntimeError("the SoftUpdate must be initialised (init_()) before stepping")
+    targets, sources = _soft_update_pairs(updater)
+    with torch.no_grad():
+        torch._foreach_lerp_(targets, sources, 1 - updater.eps)
+
+
+class FusedSoftUpdate(SoftUpdate):
+    """:class:`~torchrl.objectives.SoftUpdate` whose :meth:`step` is one fused lerp.
+
+    The same construction, state dict and update as TorchRL's ``SoftUpdate`` (Polyak
+    averaging of every target parameter, ``tau`` 0.005 in the paper's appendix); only
+    :meth:`step` differs, running :func:`fused_soft_update_` over cached flat lists instead
+    of iterating tensordicts leaf by leaf. :func:`make_update_step` does the same for a
+    plain ``SoftUpdate``; use this class where the updater is stepped directly.
+
+    Args:
+        loss_module: the loss whose ``target_*_params`` are updated.
+        eps: decay, ``1 - tau`` (exclusive with ``tau``).
+        tau: Polyak weight.
+
+    Example:
+        >>> from torchrl.data import Bounded
+        >>> from avail_torchrl.modules.actor_critic import make_droq_networks
+        >>> nets = make_droq_networks(Bounded(-1.0, 1.0, (2,)), pixel_keys=(), state_dim=3)
+        >>> loss = DroQLoss(nets.actor, nets.qvalue)
+        >>> updater = FusedSoftUpdate(loss, tau=0.005)
+        >>> updater.step()
+    """
+
+    def step(self) -> None:
+        fused_soft_update_(self)

@@ -118,3 +118,21 @@ def test_images_only_and_errors():
         make_droq_networks(SPEC, image_size=16)  # state_key set, no state_dim
     with pytest.raises(ValueError):
         make_droq_networks(SPEC, pixel_keys=(), state_key=None)
+
+
+def test_actor_get_dist_uses_the_last_probabilistic_module_of_every_head():
+    """The cached distribution module gives tensordict's distribution (K heads)."""
+    from tensordict.nn import ProbabilisticTensorDictSequential
+
+    nets = make_droq_networks(
+        Bounded(-1.0, 1.0, (2,)), pixel_keys=(), state_dim=3, num_milestones=3, num_cells=(8,)
+    )
+    td = TensorDict({"state": torch.randn(4, 3), "milestone": torch.full((4,), 2)}, [4])
+    for _ in range(2):  # first call finds the module, the second reuses it
+        dist = nets.actor.get_dist(td.clone())
+        expected = ProbabilisticTensorDictSequential.build_dist_from_params(
+            nets.actor, nets.actor.get_dist_params(td.clone())
+        )
+        torch.testing.assert_close(dist.loc, expected.loc)
+        torch.testing.assert_close(dist.scale, expected.scale)
+    assert nets.actor.__dict__["_dist_module"] is nets.actor.module[-1]

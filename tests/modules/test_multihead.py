@@ -18,6 +18,7 @@ from avail_torchrl.modules.multihead import (
     GeometricDropout,
     MilestoneMLP,
     make_mlp,
+    single_milestone,
     sparse_dropout_mask,
 )
 from avail_torchrl.modules.task_predictors import NaiveTaskPredictor
@@ -324,3 +325,22 @@ def test_geometric_dropout_under_vmap_gives_each_copy_its_own_mask():
 
     out = torch.vmap(call, randomness="different")(stacked)
     assert not torch.allclose(out[0], out[1])
+
+
+def test_single_milestone_pins_every_call_and_restores():
+    net = MilestoneMLP(in_features=4, out_features=2, num_milestones=3, num_cells=(8,))
+    x = torch.randn(6, 4)
+    z = torch.full((6,), 1)
+    with single_milestone([net], 1):
+        assert net.milestone_hint == 1
+        pinned = net(x, z)
+        # the caller's promise is what counts: no per-call check of the rows
+        other = net(x, torch.zeros(6, dtype=torch.long))
+    assert net.milestone_hint is None
+    torch.testing.assert_close(pinned, net(x, z), rtol=0, atol=0)
+    torch.testing.assert_close(other, net.heads[1](x), rtol=0, atol=0)
+    with single_milestone([net], None):  # None: routing as usual
+        torch.testing.assert_close(net(x, torch.zeros(6, dtype=torch.long)), net.heads[0](x))
+    with pytest.raises(IndexError), single_milestone([net], 3):
+        pass
+    assert net.milestone_hint is None

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from avail_torchrl.modules.actor_critic import make_droq_networks
-from avail_torchrl.objectives.droq import DroQLoss, make_update_step
+from avail_torchrl.objectives.droq import DroQLoss, FusedSoftUpdate, make_update_step
 
 from toy_envs import toy_transitions
 
@@ -395,3 +398,123 @@ def test_make_update_step_takes_one_step_of_everything():
     step(batch(seed=1))
     fresh = [p.grad for p in loss.qvalue_network_params.values(True, True)]
     assert all(not torch.equal(a, b) for a, b in zip(critic_grads, fresh))
+
+
+@pytest.mark.parametrize("direct", [True, False])
+def test_fused_soft_update_equals_torchrl_soft_update_for_every_head(direct):
+    """After N steps, every head's targets (idle heads included) are TorchRL's SoftUpdate's."""
+    loss, _ = make_loss(pixels=False, num_milestones=3)
+    twin, _ = make_loss(pixels=False, num_milestones=3)
+    twin.load_state_dict(loss.state_dict())
+    reference = SoftUpdate(twin, tau=0.005)
+    if direct:
+        fused = FusedSoftUpdate(loss, tau=0.005)
+        fused_step = fused.step
+    else:  # make_update_step replaces a plain SoftUpdate's step (no optimiser, no batch)
+        fused = SoftUpdate(loss, tau=0.005)
+        update = make_update_step(loss, [], fused)
+        loss.forward = lambda td: twin_out  # only the soft update is under test here
+        twin_out = TensorDict(
+            {k: torch.zeros((), requires_grad=True) for k in ("loss_actor", "loss_qvalue")}
+            | {"loss_alpha": torch.zeros((), requires_grad=True)},
+            [],
+        )
+
+        def fused_step():
+            update(batch())
+
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        with torch.no_grad():  # move the online critics of all heads (as K updates would)
+            for a, b in zip(
+                loss.qvalue_network_params.values(True, True),
+                twin.qvalue_network_params.values(True, True),
+            ):
+                noise = torch.randn(a.shape, generator=gen)
+                a.add_(noise)
+                b.add_(noise)
+        fused_step()
+        reference.step()
+    target = loss.target_qvalue_network_params
+    expected = twin.target_qvalue_network_params
+    online = loss.qvalue_network_params
+    for z in range(3):  # each head's targets moved, and moved as TorchRL's did
+        for t, e, o in zip(
+            head_params(target, z), head_params(expected, z), head_params(online, z)
+        ):
+            torch.testing.assert_close(t, e, rtol=0, atol=1e-6)
+            assert not torch.allclose(t, o)
+
+
+def test_fused_soft_update_cache_follows_to():
+    loss, _ = make_loss(pixels=False)
+    updater = FusedSoftUpdate(loss, tau=0.5)
+    updater.step()
+    assert loss.__dict__.get("_cache_soft_update_pairs")
+    loss.to(torch.float64)  # replaces the leaves: the cached lists must go
+    assert not loss.__dict__.get("_cache_soft_update_pairs")
+    with torch.no_grad():
+        loss.qvalue_network_params.apply(lambda t: t.fill_(1.0))
+        loss.target_qvalue_network_params.apply(lambda t: t.zero_())
+    updater.step()
+    for t in loss.target_qvalue_network_params.values(True, True):
+        assert t.dtype == torch.float64
+        torch.testing.assert_close(t, torch.full_like(t, 0.5))
+
+
+@pytest.mark.parametrize("pixels", [True, False])
+def test_single_milestone_fast_paths_equal_routing_and_to_module(pixels):
+    """The one-milestone shortcuts (heads pinned once per batch, scalar temperature index,
+    critic leaves of one head, no actor to_module) give SACLoss's routed results exactly."""
+    fast, _ = make_loss(pixels, num_milestones=3)
+    slow, _ = make_loss(pixels, num_milestones=3)
+    slow.load_state_dict(fast.state_dict())
+    slow._single_batch_milestone = lambda td: None  # route every call, per-row alpha
+    slow._actor_params_context = lambda: slow.actor_network_params.to_module(
+        slow.actor_network, preserve_module_state=False
+    )
+    with torch.no_grad():
+        fast.log_alpha.copy_(torch.tensor([0.1, -0.3, 0.2]))
+        slow.log_alpha.copy_(fast.log_alpha)
+    td = batch(3)
+    td["milestone"] = torch.full((B,), 2)
+    assert fast._single_batch_milestone(td) == 2
+    outs = []
+    for loss in (fast, slow):
+        torch.manual_seed(3)
+        out = loss(td.clone())
+        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        outs.append(out)
+    # (the temperature's loss sums in another order: equal up to rounding)
+    for key in fast.out_keys:
+        torch.testing.assert_close(outs[0][key], outs[1][key])
+    for (name, p), q in zip(fast.named_parameters(), slow.parameters()):
+        assert (p.grad is None) == (q.grad is None), name
+        if p.grad is not None:
+            torch.testing.assert_close(p.grad, q.grad, msg=name)
+    assert fast.log_alpha.grad[[0, 1]].eq(0).all() and fast.log_alpha.grad[2] != 0
+    # the pins are released after the call
+    assert all(m.milestone_hint is None for m in fast._milestone_mlps())
+
+
+def test_single_batch_milestone_only_for_one_valid_milestone():
+    loss, _ = make_loss(pixels=False, num_milestones=3)
+    td = batch(3)
+    td["milestone"] = torch.tensor([0, 1] * (B // 2))
+    assert loss._single_batch_milestone(td) is None
+    td["milestone"] = torch.full((B,), 3)  # out of range: routing raises its own error
+    assert loss._single_batch_milestone(td) is None
+    with pytest.raises(IndexError):
+        loss(td)
+    one, _ = make_loss(pixels=False)
+    assert one._single_batch_milestone(batch()) is None  # no heads, one temperature
+
+
+def test_actor_to_module_used_when_the_module_does_not_hold_the_leaves():
+    loss, _ = make_loss(pixels=False)
+    assert isinstance(loss._actor_params_context(), contextlib.nullcontext)
+    # a module whose slot holds another tensor than actor_network_params' leaf
+    store, name, leaf = loss.__dict__["_cache_actor_slots"][0]
+    store[name] = torch.nn.Parameter(leaf.detach().clone())
+    assert not isinstance(loss._actor_params_context(), contextlib.nullcontext)
+    store[name] = leaf
