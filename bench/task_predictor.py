@@ -23,11 +23,26 @@ Two label sources are compared on the same architecture (``--labels``):
   with the oracle's choice -- what the architecture reaches when the labels are
   consistent with the oracle.
 
-The simulated set's graph (reach -> reposition -> pickup -> pickup) agrees with the
-oracle on every example; the table also reports agreement on the states where the pickup
-has not succeeded (``success_pickup`` false).
+The set's reach examples cover the reach predicate along the task (the hand at the valve
+wherever the valve is, so that the VICE classifiers learn the predicate, ``bench/vice.py``);
+about half of them have the valve centred and carry the graph label ``reposition`` where
+the oracle practises pickup -- the set's only disagreement with the oracle (every
+reposition and pickup example agrees). The extra labelled states
+(:func:`~avail_torchrl.envs.milestone_sampler.labelled_states`, ``--n-labelled`` 2000:
+1000 random settled states, as before, plus 1000 poses like the reach examples, all
+labelled by the oracle) counter them. The table also reports agreement on the states
+where the pickup has not succeeded (``success_pickup`` false).
 
-Run: ``python bench/task_predictor.py --labels set`` (about 9 minutes on one CPU core;
+Measured (``--labels set``, defaults, seed 0, one CPU core; agreement with the oracle on
+held-out random / scripted / all states): 0.887 / 0.942 / 0.921 (majority class 0.573;
+recall reach / reposition / pickup 0.70 / 0.88 / 0.98). With the earlier oracle-consistent
+set (reach examples only off-centre, 1000 random labels) it was 0.887 / 0.961 / 0.933:
+the widened examples cost 0.012. Other labels measured with the widened examples (all
+held-out states): 1000 labels half random, half posed a third per milestone 0.884; 1000
+labels 3/4 random, 1/4 reach poses 0.882, 1/4 centred reach poses 0.893; 2000 labels half
+random, half centred reach poses 0.910.
+
+Run: ``python bench/task_predictor.py --labels set`` (about 8 minutes on one CPU core;
 ``--labels both`` adds the oracle-labelled control). CPU-budget deviations from the paper,
 all flags: 48 x 48 pixels (paper 84), batch 64 (paper 256), 1500 steps at the paper's lr
 3e-4 (lr 1e-3 failed to fit for some initialisations), no random-shift augmentation
@@ -66,7 +81,12 @@ def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env-id", default="avail_torchrl/ValvePickup-v0")
     p.add_argument("--n-examples", type=int, default=200, help="examples per milestone")
-    p.add_argument("--n-labelled", type=int, default=1000, help="extra oracle-labelled states")
+    p.add_argument(
+        "--n-labelled",
+        type=int,
+        default=2000,
+        help="extra oracle-labelled states (half random, half centred reach poses)",
+    )
     p.add_argument("--steps", type=int, default=1500, help="training steps")
     p.add_argument("--image-size", type=int, default=48, help="camera side (paper: 84)")
     p.add_argument(

@@ -19,13 +19,51 @@ on both sets together and on each. Goal: AUC >= 0.95 for every milestone.
 CPU profile (default): images captured at 32 x 32 (``--image-size``; the paper uses 84 x
 84, see NOTES' compute table), the paper's classifier otherwise (4 convs, 3 x FC(512) with
 Dropout(0.5), mixup alpha 10, label smoothing 0.1, random shift, Adam 3e-4), 64 negatives
-+ 64 positives per classifier step, all three classifiers each step, 150 steps.
++ 64 positives per classifier step (paper: 256), all three classifiers each step, 500
+steps. The random shift is DrQ's 4 px at 84 px scaled to the image (2 px at 32 px,
+``--shift-pad``): the same shift relative to the scene. 4 px at 32 px moves the valve by an
+eighth of the frame, and the reposition predicate is a 0.1 m threshold on its position.
 
-Images only by default: with the 29-D proprioceptive state (``--state``) the classifiers
-latch onto the finger joints (the reach examples are posed with open fingers, closure
-<= 0.3) and score grasping states -- ground-truth reach successes -- lowest. Measured
-(150 steps, 32 px): AUC reach / reposition / pickup 0.35 / 0.51 / 1.00 with the state,
-0.80 / 0.75 / 1.00 without.
+The milestone examples (``capture_from_env``, seed 0; 300 per phase) cover each
+milestone's ground-truth success region as it occurs along the task
+(:mod:`avail_torchrl.envs.milestone_sampler`): reach examples show the hand within 0.1 m
+of the valve with the valve anywhere -- off-centre or centred, on the table or held up to
+the pickup target -- hovering or grasping; reposition examples show the centred valve with
+the hand anywhere, or held up above the centre. Earlier sets were "oracle-consistent"
+(reach only with the valve off-centre, reposition only on the table), which left most
+ground-truth positives of the scripted states -- the valve centred and lifted, where both
+predicates still hold -- without any example.
+
+Measured (default command, one CPU core, 6-9 minutes; ROC AUC on all / random /
+scripted held-out states; balanced accuracy at logit 0 on all)::
+
+    milestone    all    random  scripted  bal.acc
+    reach       0.974   0.967   0.984     0.874
+    reposition  0.951   0.897   0.995     0.886
+    pickup      1.000   1.000   1.000     0.983
+
+The goal (AUC >= 0.95 on all held-out states) is met for every milestone; on the random
+states alone reposition stays at 0.90: random states put the valve uniformly over the
+tethered disc, so 46 % of them lie within 2 cm of the 0.1 m threshold (about a pixel of a
+32 x 32 frame); the AUC is 0.99 on the random states outside that band and 0.72 inside
+it. One seed (0) measured. How the figures moved (AUC reach / reposition / pickup on all
+states; 500 steps with the 4 px shift not measured):
+
+* oracle-consistent examples, 150 steps, shift 4 px: 0.725 / 0.661 / 1.000;
+* examples covering the predicates (reposition on the table only), 150 steps, shift 4 px:
+  0.864 / 0.821 / 1.000; shift 2 px: 0.756 / 0.769 / 1.000 (150 steps is still far from
+  converged: held-out examples vs ground-truth negatives 0.90 / 0.94);
+* reach examples also lifted over the centre, reposition examples lifted below the pickup
+  region, 300 steps, shift 2 px: 0.969 / 0.864 / 1.000 -- the reposition classifier scored
+  the scripted pickup states (valve 0.1-0.14 m up) below the on-table ones;
+* reposition examples lifted to any height (the current set), 500 steps, 2 px: above;
+  curve (steps 100 / 200 / 300 / 400 / 500): reach 0.905 / 0.917 / 0.969 / 0.973 /
+  0.974, reposition 0.823 / 0.876 / 0.929 / 0.946 / 0.951.
+
+Images only by default. With the 29-D proprioceptive state (``--state``) and the earlier
+examples, the classifiers latched onto the finger joints (reach examples were posed with
+open fingers, closure <= 0.3) and scored grasping states lowest: AUC 0.35 / 0.51 / 1.00
+(150 steps, 32 px); not re-measured with the current examples.
 
 The negatives are unlabelled experience (``--negative-sources``; successes are not
 filtered out, as in VICE): random-action play and random settled states, seeds disjoint
@@ -33,17 +71,14 @@ from the evaluation's.
 
 A diagnostic compares held-out milestone *examples* (same posers, another seed) with the
 ground-truth negatives: it separates what the classifiers learn (the examples'
-distribution) from the gap between the examples and the ground-truth predicates. The
-reach predicate (hand within 0.1 m of the valve) also holds while grasping and lifting,
-and the reposition predicate (valve within 0.1 m of the centre in the plane) also holds
-with the valve lifted or the hand elsewhere, but no example of either milestone shows
-such states. Measured: with 400 steps the diagnostic reaches 0.95 / 0.97 / 1.00 while the
-ground-truth AUC falls to 0.63 / 0.64 / 1.00 (best near 100 steps: 0.86 / 0.80 / 1.00):
-the classifiers sharpen onto the examples, away from the predicates.
+distribution) from the gap between the examples and the ground-truth predicates. With the
+current examples the two agree (0.95 / 0.95 / 1.00 vs 0.97 / 0.95 / 1.00); with the
+oracle-consistent ones they parted (400 steps: 0.95 / 0.97 / 1.00 against ground-truth
+AUC 0.63 / 0.64 / 1.00).
 
 Usage::
 
-    OMP_NUM_THREADS=1 python bench/vice.py               # default budget (a few minutes)
+    OMP_NUM_THREADS=1 python bench/vice.py               # default budget (6-9 minutes)
     OMP_NUM_THREADS=1 python bench/vice.py --quick       # smoke run, < 1 minute
     OMP_NUM_THREADS=1 python bench/vice.py --image-size 84 --steps 2000 --batch-size 256
 
@@ -72,7 +107,7 @@ from avail_torchrl.envs import VALVE_MILESTONES, rollout_scripted  # noqa: E402
 from avail_torchrl.envs.milestone_sampler import capture_from_env, sample_states  # noqa: E402
 from avail_torchrl.milestones.format import load_milestone_set  # noqa: E402
 from avail_torchrl.modules.classifiers import SuccessClassifiers  # noqa: E402
-from avail_torchrl.objectives.vice import VICELoss  # noqa: E402
+from avail_torchrl.objectives.vice import SHIFT_PAD, VICELoss  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 ENV_ID = "avail_torchrl/ValvePickup-v0"
@@ -217,9 +252,16 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--image-size", type=int, default=32, help="camera side (paper: 84)")
     p.add_argument("--n", type=int, default=300, help="milestone examples per phase")
-    p.add_argument("--steps", type=int, default=150, help="classifier steps")
+    p.add_argument("--steps", type=int, default=500, help="classifier steps")
     p.add_argument("--batch-size", type=int, default=64, help="negatives per classifier step")
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument(
+        "--shift-pad",
+        type=int,
+        default=None,
+        help="random-shift pad of positive images (default: DrQ's 4 px at 84 px, scaled to "
+        "--image-size, i.e. the same shift relative to the scene)",
+    )
     p.add_argument("--feature-dim", type=int, default=None, help="conv projection (paper: none)")
     p.add_argument(
         "--state",
@@ -234,7 +276,7 @@ def main(argv=None) -> dict:
     )
     p.add_argument("--eval-random", type=int, default=400, help="held-out random states")
     p.add_argument("--eval-scripted", type=int, default=6, help="held-out scripted rollouts")
-    p.add_argument("--eval-every", type=int, default=50)
+    p.add_argument("--eval-every", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", type=Path, default=Path("/tmp/avail_vice_bench"))
     p.add_argument("--out", type=Path, default=RESULTS / "vice.json")
@@ -268,7 +310,9 @@ def main(argv=None) -> dict:
     clf = SuccessClassifiers.from_milestone_set(
         ms, use_state=args.state, feature_dim=args.feature_dim
     )
-    loss = VICELoss(clf, ms.examples)
+    if args.shift_pad is None:
+        args.shift_pad = max(1, round(SHIFT_PAD * args.image_size / 84))
+    loss = VICELoss(clf, ms.examples, shift_pad=args.shift_pad)
     opt = loss.make_optimizer(lr=args.lr)
     k, b = clf.num_milestones, args.batch_size
     milestone = torch.arange(k).repeat_interleave(b)

@@ -8,16 +8,24 @@ held while the fingers close, as a person's hand would hold the valve, then let 
 keeps only states whose ground-truth success predicate holds, renders both cameras and
 writes the set with :func:`avail_torchrl.milestones.format.write_milestone_set`.
 
-It also writes the paper's "next milestone labels": random settled states, each labelled
-with the milestone the oracle task graph (appendix, "Valve3 Task Graph") would practise
-from it.
+Each milestone's examples cover its ground-truth success region as it occurs along the
+task, as a person showing "the hand is at the valve" or "the valve is centred" would show
+it in the poses the task passes through: the reach predicate (hand within 0.1 m of the
+valve) keeps holding while the hand grasps, drags and lifts the valve, so reach examples
+show the valve anywhere, on the table or held up, with the hand hovering or grasping; the
+reposition predicate (valve within 0.1 m of the centre in the plane) reads only the valve,
+so reposition examples show the centred valve with the hand anywhere, or held up above the
+centre at any height the tether allows (some of those are pickup successes too, as on the
+task's way up).
 
-The set is kept consistent with that oracle, the paper's reference for the learned graph:
-every example satisfies its phase's ground-truth success predicate *and* the oracle's
-choice at the example's state equals the example's graph label (its ``next`` milestone in
-:data:`VALVE_GRAPH`); poses that fail either are rejected and resampled. Hence reach
-examples have the valve off-centre (the oracle practises reposition there) and
-reposition examples have it centred (the oracle practises pickup).
+It also writes the paper's "next milestone labels" (:func:`labelled_states`): states,
+half random and half posed as reach examples, each labelled with the milestone the oracle
+task graph (appendix, "Valve3 Task Graph") would practise from it. Every reposition and
+pickup example's graph label (its ``next`` milestone in :data:`VALVE_GRAPH`) is the
+oracle's choice at its state; reach examples with the valve centred are labelled
+``reposition`` by the graph where the oracle practises pickup, and the labelled states,
+which include such poses with the oracle's label, are what tells the task predictor so
+(measured in ``bench/task_predictor.py``).
 """
 
 from __future__ import annotations
@@ -32,8 +40,8 @@ import mujoco
 import numpy as np
 
 from avail_torchrl.envs._valve_base import (
-    HUB_HALF_HEIGHT,
     ORACLE_CENTERED,
+    SUCCESS_RADIUS,
     TETHER_LENGTH,
     VALVE_MILESTONES,
     VALVE_REST_Z,
@@ -51,6 +59,7 @@ __all__ = [
     "pose_reposition",
     "sample_states",
     "graph_label",
+    "labelled_states",
 ]
 
 #: The Valve3 milestone graph: reach -> reposition -> pickup -> pickup, T = 100 (appendix).
@@ -67,11 +76,11 @@ VALVE_GRAPH = MilestoneGraph(
 
 # Largest valve distance from the anchor used when posing (inside the 0.15 m tether).
 _MAX_R = TETHER_LENGTH - 0.008
-# Reach examples keep the valve this far from the centre: the oracle's "centred" test is
-# < 0.1 m (ORACLE_CENTERED); the margin keeps settled poses on the reposition side of it.
-_OFF_CENTRE_R = ORACLE_CENTERED + 0.006
 # Reposition examples keep the valve within this radius (inside the 0.1 m predicate).
 _CENTRE_R = ORACLE_CENTERED - 0.01
+# Hovering reach examples keep the hand within this distance of the valve (inside the 0.1 m
+# predicate; the margin covers the hand's drift while the pose settles).
+_REACH_R = SUCCESS_RADIUS - 0.005
 
 
 def _clear(env: ValveEnvBase) -> None:
@@ -111,48 +120,81 @@ def _hover(env: ValveEnvBase, valve: np.ndarray, hand: np.ndarray, closure: floa
     env.settle(2)
 
 
-def pose_reach(env: ValveEnvBase, rng: np.random.Generator) -> str:
-    """The hand at the valve, the valve off-centre (reach succeeds, oracle: reposition).
+def _hand_near(valve: np.ndarray, rng: np.random.Generator, lowest: float) -> np.ndarray:
+    """A grasp-point position uniform in the part of the reach ball above ``lowest``.
 
-    The valve lies anywhere in the tethered range at least ``_OFF_CENTRE_R`` from the
-    centre. The reach predicate (hand within 0.1 m of the valve) holds whatever the
-    fingers do, so the fingers range from open to closed: a third of the poses grasp the
-    hub (some lifting it by up to 3 cm, as far as the tether lets it), the rest hover with
-    any closure.
+    The ball is the reach predicate's (``_REACH_R`` < 0.1 m around the valve centre); the
+    offset is at least ``lowest`` above the centre so the hand hovers over the hub and
+    prongs rather than being posed inside them.
+    """
+    while True:
+        offset = rng.uniform([-_REACH_R, -_REACH_R, lowest], [_REACH_R, _REACH_R, _REACH_R])
+        if offset @ offset < _REACH_R**2:
+            return valve + offset
+
+
+def _lifted_z(xy: np.ndarray, rng: np.random.Generator) -> float:
+    """A held valve's height: uniform from the table up to where the tether stops it."""
+    top = np.sqrt(max(_MAX_R**2 - xy @ xy, 0.0))
+    return float(rng.uniform(VALVE_REST_Z, max(VALVE_REST_Z, top)))
+
+
+def pose_reach(
+    env: ValveEnvBase, rng: np.random.Generator, radius: tuple[float, float] = (0.0, _MAX_R)
+) -> str:
+    """The hand at the valve, wherever the task has the valve (the reach predicate holds).
+
+    The reach predicate (hand within 0.1 m of the valve) keeps holding while the hand
+    grasps, drags and lifts the valve, so the examples show the hand at the valve as it
+    occurs along the whole task: the valve anywhere in the tethered range (uniform over
+    the disc, so about half of them centred), with the hand hovering anywhere in the
+    predicate's ball above the hub with any finger closure (45 %), grasping the valve on
+    the table (20 %) or holding it up (35 %): anywhere the tether allows, or near the
+    centre on the way up to the pickup target, as the task lifts it.
+
+    The graph label of these examples is ``reposition``; where the valve is centred the
+    oracle practises pickup instead. Those are the only examples of the set whose graph
+    label differs from the oracle's choice; the set's extra labelled states include such
+    poses with the oracle's label (:func:`labelled_states`). ``radius`` bounds the valve's
+    distance from the centre (the lifted-over-the-centre poses excepted).
     """
     _clear(env)
-    xy = env.sample_valve_xy(rng, (_OFF_CENTRE_R, _MAX_R))
+    xy = env.sample_valve_xy(rng, radius)
     valve = np.array([xy[0], xy[1], VALVE_REST_Z])
     u = rng.uniform()
-    if u < 1 / 3:
-        if u < 1 / 6:  # slightly lifted, as far as the tether allows
-            top = np.sqrt(max(_MAX_R**2 - xy @ xy, 0.0))
-            valve[2] = rng.uniform(VALVE_REST_Z, max(VALVE_REST_Z, min(top, VALVE_REST_Z + 0.03)))
-        _grasp(env, valve, rng, closure=float(rng.uniform(0.6, 1.0)))
-    else:
-        offset = np.array(
-            [*rng.uniform(-0.04, 0.04, 2), rng.uniform(env.grasp_height + 0.005, 0.085)]
-        )
-        _hover(env, valve, valve + offset, float(rng.uniform(0.0, 1.0)), rng)
+    if u < 0.45:
+        hand = _hand_near(valve, rng, env.grasp_height + 0.005)
+        _hover(env, valve, hand, float(rng.uniform(0.0, 1.0)), rng)
+        return "reach"
+    if u >= 0.825:  # lifted over the centre, as on the way to the pickup target
+        xy = env.sample_valve_xy(rng, (0.0, 0.05))
+        valve[:2] = xy
+    if u >= 0.65:
+        valve[2] = _lifted_z(xy, rng)
+    _grasp(env, valve, rng, closure=float(rng.uniform(0.6, 1.0)))
     return "reach"
 
 
 def pose_reposition(env: ValveEnvBase, rng: np.random.Generator) -> str:
-    """The valve centred on the table, the hand anywhere (reposition succeeds, oracle: pickup).
+    """The valve centred, the hand anywhere (reposition succeeds, oracle: pickup).
 
-    The reposition predicate reads only the valve (within 0.1 m of the centre in the
-    plane), so the hand ranges over the workspace: holding the hub (30 %), over the valve
-    (30 %) or anywhere (40 %), with any finger closure.
+    The reposition predicate reads only the valve's position in the table plane (within
+    0.1 m of the centre), so the valve lies centred on the table with the hand anywhere
+    -- holding the hub (20 %), near it (25 %) or anywhere in the workspace (30 %), any
+    finger closure -- or is held up above the centre (25 %) at any height the tether
+    allows, as while it is being picked up (some of these are pickup successes too).
     """
     _clear(env)
     xy = env.sample_valve_xy(rng, (0.0, _CENTRE_R))
     valve = np.array([xy[0], xy[1], VALVE_REST_Z])
     u = rng.uniform()
-    if u < 0.3:
+    if u < 0.45:
+        if u >= 0.2:
+            valve[2] = _lifted_z(xy, rng)
         _grasp(env, valve, rng, closure=float(rng.uniform(0.6, 1.0)))
         return "reposition"
-    if u < 0.6:
-        hand = valve + [*rng.uniform(-0.06, 0.06, 2), env.grasp_height + rng.uniform(0.01, 0.08)]
+    if u < 0.7:
+        hand = _hand_near(valve, rng, env.grasp_height + 0.005)
     else:
         hand = np.array([*rng.uniform(-0.22, 0.22, 2), rng.uniform(0.06, 0.3)])
     _hover(env, valve, hand, float(rng.uniform(0.0, 1.0)), rng)
@@ -207,24 +249,18 @@ def graph_label(name: str) -> int:
     return VALVE_MILESTONES.index(VALVE_GRAPH.milestones[VALVE_GRAPH.index(name)].next)
 
 
-# Largest valve speed (m/s) of a settled reposition example.
+# Largest valve speed (m/s) of a settled example (a held or resting valve, not a falling one).
 _SETTLED_SPEED = 0.05
 
 
 def _accept(name: str, info: dict[str, Any], env: ValveEnvBase) -> bool:
-    """Phase predicate and oracle consistency (the oracle's choice is the graph label)."""
+    """The phase's predicate holds and the valve is settled (held still or at rest)."""
     if name == "random":
         return True
-    if not info[f"success_{name}"] or int(info["oracle_milestone"]) != graph_label(name):
+    if not info[f"success_{name}"]:
         return False
-    if name == "reposition":
-        # on the table and at rest, so that reposition examples are not pickup examples
-        v = env.data.qvel[env._valve_vadr : env._valve_vadr + 3]
-        return (
-            env.object_pos[2] < VALVE_REST_Z + HUB_HALF_HEIGHT
-            and float(np.linalg.norm(v)) < _SETTLED_SPEED
-        )
-    return True
+    v = env.data.qvel[env._valve_vadr : env._valve_vadr + 3]
+    return float(np.linalg.norm(v)) < _SETTLED_SPEED
 
 
 def sample_states(
@@ -233,11 +269,12 @@ def sample_states(
     n: int,
     rng: np.random.Generator,
     max_tries: int | None = None,
+    poser: Callable[[ValveEnvBase, np.random.Generator], Any] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """``n`` settled states of milestone ``name`` (or ``"random"``) that pass its predicate.
 
-    A milestone's states also have the oracle's choice equal to their graph label
-    (:func:`graph_label`); poses that fail are resampled.
+    A milestone's states also have the valve settled (held still or at rest); poses that
+    fail are resampled.
 
     Args:
         env: a ``ValvePickup*`` env (wrappers are unwrapped; it must have been reset).
@@ -245,6 +282,8 @@ def sample_states(
         n: number of accepted states.
         rng: the generator of the poses.
         max_tries: give up (``RuntimeError``) after this many poses (default ``20 * n``).
+        poser: poses to draw instead of ``name``'s own (they must still pass its
+            predicate); e.g. reach poses restricted to a centred valve.
 
     Returns:
         ``(observations, info)``: stacked observation arrays ``(n, ...)`` and the ground
@@ -260,7 +299,8 @@ def sample_states(
         True
     """
     base: ValveEnvBase = env.unwrapped  # type: ignore[assignment]
-    poser = pose_random if name == "random" else POSERS[name]
+    if poser is None:
+        poser = pose_random if name == "random" else POSERS[name]
     obs_list, info_list = [], []
     tries, limit = 0, max_tries or 20 * n
     while len(obs_list) < n:
@@ -281,6 +321,49 @@ def sample_states(
     return obs, infos
 
 
+def labelled_states(
+    env: gym.Env, n: int, rng: np.random.Generator
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``n`` states labelled with the oracle's milestone: half random, half reach poses.
+
+    The paper's extra "next milestone" labels. Half are random settled states
+    (:func:`pose_random`), the only source of the oracle's ``reach`` label (hand away from
+    an off-centre valve); half are posed like the reach examples (:func:`pose_reach`),
+    about half of them with the valve centred: there the reach examples' graph label
+    (``reposition``) and the oracle (``pickup``) disagree, and these labels say what to
+    practise. Measured in ``bench/task_predictor.py`` (2000 labels, agreement on held-out
+    states): 0.921 this way; 0.910 with the reach poses all centred; 0.88-0.89 with 1000
+    labels (a quarter of reach poses, centred or not, or half posed along the task).
+
+    Args:
+        env: a ``ValvePickup*`` env (reset).
+        n: number of states.
+        rng: the generator of the poses.
+
+    Returns:
+        ``(observations, oracle_milestone)``: stacked observations ``(n, ...)`` and the
+        oracle's milestone index of each, ``int64 (n,)``.
+
+    Example:
+        >>> import numpy as np, gymnasium as gym, avail_torchrl.envs
+        >>> env = gym.make("avail_torchrl/ValvePickupLite-v0", pixels=False)
+        >>> _ = env.reset(seed=0)
+        >>> obs, label = labelled_states(env, 8, np.random.default_rng(0))
+        >>> obs["state"].shape, label.shape
+        ((8, 8), (8,))
+    """
+    n_reach = n // 2
+    parts = [("random", n - n_reach, None), ("reach", n_reach, None)]
+    obs_parts, labels = [], []
+    for name, m, poser in parts:
+        if m > 0:
+            obs, info = sample_states(env, name, m, rng, poser=poser)
+            obs_parts.append(obs)
+            labels.append(info["oracle_milestone"])
+    obs = {k: np.concatenate([o[k] for o in obs_parts]) for k in obs_parts[0]}
+    return obs, np.concatenate(labels).astype(np.int64)
+
+
 def capture_from_env(
     env_id: str,
     out_dir: str | os.PathLike,
@@ -295,15 +378,16 @@ def capture_from_env(
 
     Writes ``n`` examples per milestone of :data:`VALVE_GRAPH` (reach -> reposition ->
     pickup -> pickup, horizon 100; appendix: 300 per phase), each with both cameras and the
-    env's ``state``, plus ``n_labelled`` random settled states grouped by the oracle task
-    graph's milestone (the task predictor's extra "next milestone" labels).
+    env's ``state``, plus ``n_labelled`` states (:func:`labelled_states`: random, and posed
+    as reach examples) grouped by the oracle task graph's milestone (the task predictor's
+    extra "next milestone" labels).
 
     Args:
         env_id: a gymnasium id, e.g. ``"avail_torchrl/ValvePickup-v0"``.
         out_dir: destination folder of the set.
         n: examples per milestone.
         seed: seed of the poses (same seed, same set).
-        n_labelled: random labelled states (default ``n``; 0 for none).
+        n_labelled: oracle-labelled states (default ``n``; 0 for none).
         overwrite: replace an existing set at ``out_dir``.
         **env_kwargs: for ``gym.make`` (e.g. ``image_size``, ``privileged_state=True`` to
             store the valve pose in ``state`` for state-only runs). ``pixels`` must stay on.
@@ -335,9 +419,9 @@ def capture_from_env(
         labelled = []
         n_lab = n if n_labelled is None else n_labelled
         if n_lab > 0:
-            obs, info = sample_states(env, "random", n_lab, rng)
+            obs, oracle = labelled_states(env, n_lab, rng)
             for z, name in enumerate(VALVE_MILESTONES):
-                sel = info["oracle_milestone"] == z
+                sel = oracle == z
                 if sel.any():
                     labelled.append((name, {k: obs[k][sel] for k in (*cams, "state")}))
         return write_milestone_set(out_dir, VALVE_GRAPH, examples, labelled, overwrite=overwrite)

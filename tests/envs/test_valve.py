@@ -110,9 +110,16 @@ def test_predicates_on_posed_states(env_id):
         info = env._get_info()
         assert not (info["success_reach"] or info["success_reposition"] or info["success_pickup"])
         assert info["oracle_milestone"] == VALVE_MILESTONES.index("reach")
-    # grasped but on the table at the centre: reposition, not pickup
-    _, info = sampler.sample_states(env, "reposition", 3, rng)
-    assert not info["success_pickup"].any()
+    # the valve centred on the table, the hand just above its hub: reach and reposition
+    # hold, pickup does not, and the oracle practises pickup next
+    mujoco.mj_resetData(env.model, env.data)
+    env.set_valve_pose([0.0, 0.0, VALVE_REST_Z])
+    env.pose_robot(np.array([0.0, 0.0, VALVE_REST_Z + 0.08]))
+    mujoco.mj_forward(env.model, env.data)
+    env.settle(2)
+    info = env._get_info()
+    assert info["success_reach"] and info["success_reposition"] and not info["success_pickup"]
+    assert info["oracle_milestone"] == VALVE_MILESTONES.index("pickup")
 
 
 @pytest.mark.parametrize("env_id", IDS)
