@@ -22,18 +22,19 @@ succeeds if the valve is picked up at the end. Per-milestone rows (pi_z alone fo
 from a random initial state) are reported where a method has that milestone.
 
 Budget (``--help`` defaults): 7 methods x 3 seeds x 8,000 steps, two runs at a time on the
-two cores (``--jobs 2``). One run costs ~7 min of training (~20 steps/s on one core: DroQ
-UTD 2 x batch 128 plus VICE) and ~1.5 min of evaluation (4 snapshots x 10 episodes per row),
-so the comparison takes about 21 x 8.5 / 2 = ~90 minutes here. 8,000 steps is far short of
-the paper's budget (its real-robot runs take days): this bench compares the methods on equal,
-small budgets, it does not reproduce the paper's final success rates.
+two cores (``--jobs 2``). Measured with one seed (``--seeds 1``) while other jobs shared the
+cores: 530-780 s of training per run (DroQ UTD 2 x batch 128 plus VICE; sac_sparse has no
+classifier) and 50-115 s of evaluation (4 snapshots x 10 episodes per row), so the default
+takes about 21 x 11 / 2 = ~2 hours on a shared machine, ~90 minutes on an idle one. 8,000
+steps is far short of the paper's budget (its real-robot runs take days): this bench compares
+the methods on equal, small budgets; it does not reproduce the paper's final success rates.
 
 Interrupted, it resumes: a run with an evaluation is not run again, a run with a checkpoint
 continues with ``--resume``.
 
 Usage::
 
-    OMP_NUM_THREADS=1 python bench/learning.py                        # ~90 minutes
+    OMP_NUM_THREADS=1 python bench/learning.py                        # ~90-120 minutes
     OMP_NUM_THREADS=1 python bench/learning.py --quick                # smoke run, ~5 minutes
     OMP_NUM_THREADS=1 python bench/learning.py --methods avail_learned sac_vice --seeds 1
 
@@ -220,7 +221,7 @@ def plot(runs: dict[str, dict[int, list[dict]]], path: Path) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0] + " Default budget: about 90 minutes on 2 cores.",
+        description=__doc__.split("\n\n")[0] + " Default budget: about 90-120 minutes on 2 cores.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n\n", 1)[1],
     )
