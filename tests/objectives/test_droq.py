@@ -75,6 +75,22 @@ def untouched(params) -> bool:
     return all(g is None or g == 0 for g in grads(params))
 
 
+def assert_same_losses_and_grads(a, b, td, seed: int) -> None:
+    """Two losses on the same batch and random draws: equal outputs and parameter gradients."""
+    outs = []
+    for loss in (a, b):
+        torch.manual_seed(seed)
+        out = loss(td.clone())
+        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+        outs.append(out)
+    for key in a.out_keys:
+        torch.testing.assert_close(outs[0][key], outs[1][key])
+    for (name, p), q in zip(a.named_parameters(), b.parameters(), strict=True):
+        assert (p.grad is None) == (q.grad is None), name
+        if p.grad is not None:
+            torch.testing.assert_close(p.grad, q.grad, msg=name)
+
+
 @pytest.mark.parametrize("pixels", [True, False])
 @pytest.mark.parametrize("num_milestones", [None, 3])
 def test_loss_keys_and_shapes(pixels, num_milestones):
@@ -337,18 +353,7 @@ def test_critic_loop_equals_torchrl_vmap(num_milestones):
         b = vmapped._vmap_qnetworkN0(td_in.clone(), getattr(vmapped, name))
         torch.testing.assert_close(a, b["state_action_value"])
         assert a.shape == (2, B, 1)
-    outs = []
-    for loss in (loop, vmapped):
-        torch.manual_seed(7)
-        out = loss(td.clone())
-        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
-        outs.append(out)
-    for key in loop.out_keys:
-        torch.testing.assert_close(outs[0][key], outs[1][key])
-    for (name, p), q in zip(loop.named_parameters(), vmapped.parameters()):
-        assert (p.grad is None) == (q.grad is None), name
-        if p.grad is not None:
-            torch.testing.assert_close(p.grad, q.grad, msg=name)
+    assert_same_losses_and_grads(loop, vmapped, td, seed=7)
 
 
 def test_critic_loop_sees_in_place_updates_of_cached_parameters():
@@ -479,19 +484,8 @@ def test_single_milestone_fast_paths_equal_routing_and_to_module(pixels):
     td = batch(3)
     td["milestone"] = torch.full((B,), 2)
     assert fast._single_batch_milestone(td) == 2
-    outs = []
-    for loss in (fast, slow):
-        torch.manual_seed(3)
-        out = loss(td.clone())
-        (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
-        outs.append(out)
     # (the temperature's loss sums in another order: equal up to rounding)
-    for key in fast.out_keys:
-        torch.testing.assert_close(outs[0][key], outs[1][key])
-    for (name, p), q in zip(fast.named_parameters(), slow.parameters()):
-        assert (p.grad is None) == (q.grad is None), name
-        if p.grad is not None:
-            torch.testing.assert_close(p.grad, q.grad, msg=name)
+    assert_same_losses_and_grads(fast, slow, td, seed=3)
     assert fast.log_alpha.grad[[0, 1]].eq(0).all() and fast.log_alpha.grad[2] != 0
     # the pins are released after the call
     assert all(m.milestone_hint is None for m in fast._milestone_mlps())
