@@ -345,7 +345,7 @@ class VICELoss(LossModule):
 
     # -- LossModule ----------------------------------------------------------------------
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        """No value estimator: a classifier loss has no value keys to forward (LossModule hook)."""
 
     @property
     def in_keys(self) -> list[NestedKey]:
