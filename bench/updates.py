@@ -294,8 +294,8 @@ def bare_step(p: dict, adam: str):
     torch.manual_seed(0)
     nets = make_nets(p, p["milestones"])
     encoder = nets.encoder.module if nets.encoder is not None else None
-    actor_mlp = nets.actor.module[0][0].module
-    extractor = nets.actor.module[0][1].module
+    loc_scale = nets.actor.module[0].module  # the actor's MLP, then NormalParamExtractor
+    actor_mlp, extractor = loc_scale.net, loc_scale.extractor
     critic_mlp = _mlp(nets.qvalue)
     if p["milestones"]:
         actor_mlp, critic_mlp = actor_mlp.heads[1], critic_mlp.heads[1]

@@ -49,8 +49,9 @@ from tensordict.nn import (
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, TensorSpec
-from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import ProbabilisticActor, ValueOperator
 
+from avail_torchrl.modules.distributions import FastTanhNormal
 from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
 from avail_torchrl.modules.multihead import MilestoneMLP, make_mlp
 
@@ -196,13 +197,26 @@ def make_actor_head(
     action_dim = int(action_spec.shape[-1])
     net = _head(in_features, 2 * action_dim, num_cells, num_milestones)
     keys = list(in_keys) + ([milestone_key] if num_milestones is not None else [])
-    module = TensorDictSequential(
-        TensorDictModule(net, in_keys=keys, out_keys=["_actor_params"]),
-        TensorDictModule(
-            NormalParamExtractor(), in_keys=["_actor_params"], out_keys=["loc", "scale"]
-        ),
-    )
+    module = TensorDictModule(_LocScale(net), in_keys=keys, out_keys=["loc", "scale"])
     return _probabilistic_actor(module, action_spec, action_key)
+
+
+class _LocScale(nn.Module):
+    """``net`` then ``NormalParamExtractor``: the policy's (loc, scale) in one module call.
+
+    TorchRL's SAC recipe wraps ``nn.Sequential(net, NormalParamExtractor())`` in one
+    TensorDictModule; the K-head ``net`` takes two inputs (features, milestone), which
+    ``nn.Sequential`` cannot pass, hence this module. One TensorDictModule instead of a
+    TensorDictSequential of two saves ~0.2 ms per actor call on a CPU core (two per update).
+    """
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+        self.extractor = NormalParamExtractor()
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.extractor(self.net(*inputs))
 
 
 class _ProbabilisticActor(ProbabilisticActor):
@@ -236,7 +250,7 @@ def _probabilistic_actor(
         in_keys=["loc", "scale"],
         out_keys=[action_key],
         spec=action_spec,
-        distribution_class=TanhNormal,
+        distribution_class=FastTanhNormal,
         distribution_kwargs={"low": low, "high": high},
     )
 

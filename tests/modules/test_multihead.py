@@ -204,7 +204,7 @@ def test_actor_exploration_modes_route_by_milestone():
         a2 = actor(td.clone())["action"]
     torch.testing.assert_close(a1, a2)
     # deterministic action = tanh(loc) of the row's own head
-    heads = actor.module[0].module[0].module
+    heads = actor.module[0].module.net
     loc = torch.stack([heads.heads[int(m)](s)[:2] for s, m in zip(state, milestone)])
     torch.testing.assert_close(a1, torch.tanh(loc), atol=1e-4, rtol=1e-4)
     with set_exploration_type(ExplorationType.RANDOM):
