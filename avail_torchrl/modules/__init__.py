@@ -1,4 +1,5 @@
-"""Networks of AVAIL: pixel encoder, K-head MLPs, success classifiers, task predictors, DroQ."""
+"""Networks of AVAIL: pixel encoder, K-head MLPs, success classifiers, task predictors, DroQ
+actor/critic and their action distribution."""
 
 from avail_torchrl.modules.actor_critic import (
     DroQNetworks,
@@ -9,6 +10,7 @@ from avail_torchrl.modules.actor_critic import (
     make_qvalue_head,
 )
 from avail_torchrl.modules.classifiers import SuccessClassifierNet, SuccessClassifiers
+from avail_torchrl.modules.distributions import FastTanhNormal
 from avail_torchrl.modules.encoders import PixelEncoder, stack_cameras
 from avail_torchrl.modules.multihead import GeometricDropout, MilestoneMLP, make_mlp
 from avail_torchrl.modules.task_predictors import (
@@ -21,6 +23,7 @@ from avail_torchrl.modules.task_predictors import (
 
 __all__ = [
     "DroQNetworks",
+    "FastTanhNormal",
     "GeometricDropout",
     "LearnedTaskPredictor",
     "MilestoneMLP",
