@@ -22,19 +22,21 @@ succeeds if the valve is picked up at the end. Per-milestone rows (pi_z alone fo
 from a random initial state) are reported where a method has that milestone.
 
 Budget (``--help`` defaults): 7 methods x 3 seeds x 8,000 steps, two runs at a time on the
-two cores (``--jobs 2``). Measured with one seed (``--seeds 1``) while other jobs shared the
-cores: 530-780 s of training per run (DroQ UTD 2 x batch 128 plus VICE; sac_sparse has no
-classifier) and 50-115 s of evaluation (4 snapshots x 10 episodes per row), so the default
-takes about 21 x 11 / 2 = ~2 hours on a shared machine, ~90 minutes on an idle one. 8,000
-steps is far short of the paper's budget (its real-robot runs take days): this bench compares
-the methods on equal, small budgets; it does not reproduce the paper's final success rates.
+two cores (``--jobs 2``). Measured: seeds 1 and 2 (14 runs; beside them only short profiling
+jobs and one 8-minute test run) took 71.6 minutes: 410-560 s of training per run (DroQ
+UTD 2 x batch 128 plus VICE; ``sac_sparse`` has no classifier, the AVAIL variants the
+most) and 49-95 s of evaluation (4 snapshots x 10 episodes per row), so all 21 runs take
+~107 minutes here, over the ~90 the bench was planned for; ``--seeds 2`` (~72 minutes) or
+``--frames 6000`` fit in 90. 8,000 steps is far short of the paper's budget (its real-robot
+runs take days): this bench compares the methods on equal, small budgets; it does not
+reproduce the paper's final success rates.
 
 Interrupted, it resumes: a run with an evaluation is not run again, a run with a checkpoint
 continues with ``--resume``.
 
 Usage::
 
-    OMP_NUM_THREADS=1 python bench/learning.py                        # ~90-120 minutes
+    OMP_NUM_THREADS=1 python bench/learning.py                        # ~107 minutes here
     OMP_NUM_THREADS=1 python bench/learning.py --quick                # smoke run, ~5 minutes
     OMP_NUM_THREADS=1 python bench/learning.py --methods avail_learned sac_vice --seeds 1
 
@@ -221,7 +223,8 @@ def plot(runs: dict[str, dict[int, list[dict]]], path: Path) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0] + " Default budget: about 90-120 minutes on 2 cores.",
+        description=__doc__.split("\n\n")[0]
+        + " Default budget: ~107 minutes on 2 cores (measured).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=__doc__.split("\n\n", 1)[1],
     )

@@ -46,25 +46,26 @@ Goals (issue 6): TorchRL machinery <= 15 % over bare PyTorch (``droq_m1 / bare``
 with M = L = 1 <= 1.2 x SAC's update (``droq_m1 / sac``).
 
 Results (``bench/results/updates.json``, ``updates.png``; one CPU thread, fused Adam,
-medians of interleaved updates (60 per method; 150 for ``valve_lite``) on a 2-core machine
-shared with training jobs (load average 4.4-4.9 during these runs), so absolute times carry
-+-20 % of load; ratios within one run are what to compare. ``pixel84`` is kept from the
-earlier run, with torch's default Adam):
+medians of interleaved updates (60 per method; 150 for ``valve_lite``). ``state`` and
+``valve_lite`` ran on an idle 2-core machine after the actor changes below (second column
+pair: a second run); ``lite48`` and ``pixel84`` are kept from earlier runs, with other jobs
+sharing the cores (``pixel84`` with torch's default Adam): there the actor's Python is
+<0.1 % of an update. Ratios within one run are what to compare):
 
 ==========  ===============  =========  =======  ======  ===========================
 profile     method           ms/update  vs bare  vs sac  second run (ms, vs bare)
 ==========  ===============  =========  =======  ======  ===========================
-state       bare                  43.1     1.00    0.73
-state       droq_m1               46.7     1.08    0.79
-state       droq_m1_vmap          60.1     1.40    1.02
-state       droq                  47.8     1.11    0.81
-state       sac                   58.7     1.36    1.00
-valve_lite  bare                  27.0     1.00    0.66  27.1  1.00
-valve_lite  droq_m1               32.0     1.19    0.78  32.1  1.19
-valve_lite  droq_m1_tdsoft        33.3     1.23    0.81  33.1  1.22
-valve_lite  droq_m1_vmap          40.5     1.50    0.99  42.1  1.56
-valve_lite  droq_m1_k1            30.9     1.14    0.75  33.0  1.22
-valve_lite  sac                   41.1     1.52    1.00  41.4  1.53
+state       bare                  28.9     1.00    0.73
+state       droq_m1               30.6     1.06    0.77
+state       droq_m1_vmap          40.0     1.38    1.01
+state       droq                  30.8     1.06    0.78
+state       sac                   39.6     1.37    1.00
+valve_lite  bare                  17.6     1.00    0.67  17.7  1.00
+valve_lite  droq_m1               19.9     1.13    0.76  20.1  1.13
+valve_lite  droq_m1_tdsoft        20.8     1.18    0.79  21.0  1.18
+valve_lite  droq_m1_vmap          26.1     1.48    1.00  26.2  1.48
+valve_lite  droq_m1_k1            19.5     1.11    0.74  19.5  1.10
+valve_lite  sac                   26.2     1.49    1.00  26.2  1.48
 lite48      bare                 594.6     1.00    0.32
 lite48      droq_m1              595.3     1.00    0.32
 lite48      droq_m1_vmap         597.7     1.01    0.32
@@ -77,15 +78,28 @@ pixel84     droq                7397.6     1.99    0.61
 pixel84     sac                12080.0     3.26    1.00
 ==========  ===============  =========  =======  ======  ===========================
 
-The 15 % goal is met for state networks (1.08) and pixels (1.00); DroQ is 0.31-0.81 x
-SAC's update everywhere. For ``valve_lite`` (K = 3, batch 128) it is not reliably met:
-``droq_m1`` was 1.16-1.24 x bare over five interleaved runs (the two above, a third with
-300 updates of bare / droq_m1 / droq_m1_k1: 1.24, 1.17 for K = 1; two with 150:
-1.17, 1.16). What is left is no longer the K heads: the same networks with one head
-(``droq_m1_k1``) were 1.11-1.22 x in the same runs. An interleaved run of HEAD's DroQLoss
-against this one (120 updates each, batch 128): K = 3 36.6 -> 34.0 ms, K = 1 34.2 -> 33.2
-ms, bare 27.5 ms, so K = 3's extra cost over K = 1 went from 2.4 to 0.8 ms, and from 3-5 ms
-at batch 256 before.
+Both goals are met on every profile: TorchRL's machinery costs 1.00-1.13 x bare PyTorch and
+DroQ with M = L = 1 costs 0.31-0.77 x SAC's update. ``valve_lite`` (K = 3, batch 128) was
+the tight one: 1.16-1.24 x in earlier runs on a shared machine, and the commit before the
+actor changes gave, on the same idle machine minutes earlier, bare 17.8 ms, ``droq_m1`` 20.8
+ms (1.17 x), ``droq_m1_k1`` 20.4 ms (1.15 x).
+
+Findings, the actor (K = 1 too). SAC's actor path runs twice per update (actor loss, target)
+and cost ~1.2 ms per call more than the actor's MLP alone at batch 128 (the bare policy's
+written-out TanhNormal is ~0.4 ms): TorchRL's
+``TanhNormal.rsample_and_log_prob`` goes through ``Independent(Normal)``, the transform
+chain and its log-determinants, and its ``SafeTanh`` autograd Function binds its
+arguments with ``inspect.signature`` on every call (~0.25 ms); the actor was also a
+TensorDictSequential of two TensorDictModules (MLP, then ``NormalParamExtractor``). Now
+the actor is one TensorDictModule whose module returns (loc, scale) (as TorchRL's SAC
+recipe builds it) and its distribution is
+:class:`~avail_torchrl.modules.distributions.FastTanhNormal`: ``TanhNormal`` with that
+call in closed form, from the same draw (tested equal to ``TanhNormal``: actions,
+log-probabilities, gradients). Measured per call (get_dist + rsample_and_log_prob, batch
+128, min of 5, other jobs on the cores): 2.11-2.36 ms before, 1.86-2.02 ms after. What is left over bare (~2 ms
+per update) is spread over ~700 more Python calls per update (tensordict ``select`` /
+``clone`` / ``exclude``, ``TanhNormal`` construction with its bound checks, ~0.15 ms, the
+value estimator, the TD error for priorities), a few microseconds each.
 
 Findings, K heads. The K = 3 surplus was Python per parameter leaf and per head call: (1)
 TorchRL's ``SoftUpdate.step`` iterates its tensordicts and lerps leaf by leaf, for every
@@ -104,18 +118,6 @@ critic leaves. (4) tensordict's ``get_dist`` walks every submodule (every head's
 find the distribution module: the actor of ``make_droq_networks`` finds it once.
 Tested: the fused update equals TorchRL's for every head after N steps; the one-milestone
 fast paths give SACLoss's routed losses and gradients.
-
-Findings, the rest (K = 1 too, ~3-5 ms per update at batch 128): TorchRL's actor path
-(``get_dist`` through two TensorDictModules and a TensorDictSequential, ``TanhNormal``
-construction with its bound checks, ``SafeTanh``'s autograd Function, which calls
-``inspect.signature`` on every call, ``rsample_and_log_prob`` via ``Independent``) costs
-~0.5 ms more per call than the written-out TanhNormal, twice per update; the rest is spread
-over ~1,000 more Python calls per update than the bare loop (tensordict ``select`` /
-``expand`` / ``clone`` / ``exclude``, key lookups, the value estimator, TD-error for
-priorities), each a few microseconds, and that share grows with the machine's load. The op
-counts and aten time of the two are equal (torch profiler). Closing it would mean writing
-the actor distribution and the loss without TorchRL's modules, i.e. re-implementing
-SACLoss, which this benchmark is meant to avoid.
 
 Findings, earlier (state profile). The state-profile overhead over ``bare`` was not
 compute: with the old vmapped critics the op-level profiler counted about as much aten
