@@ -207,7 +207,8 @@ class _LocScale(nn.Module):
     TorchRL's SAC recipe wraps ``nn.Sequential(net, NormalParamExtractor())`` in one
     TensorDictModule; the K-head ``net`` takes two inputs (features, milestone), which
     ``nn.Sequential`` cannot pass, hence this module. One TensorDictModule instead of a
-    TensorDictSequential of two saves ~0.2 ms per actor call on a CPU core (two per update).
+    TensorDictSequential of two saves ~0.1-0.2 ms per actor call on a CPU core (two per
+    update).
     """
 
     def __init__(self, net: nn.Module) -> None:

@@ -24,8 +24,9 @@ class FastTanhNormal(TanhNormal):
 
     ``TanhNormal.rsample_and_log_prob`` draws the pre-tanh value through ``Independent`` and
     ``Normal``, squashes it through the transform chain and asks each transform for its
-    log-determinant: about 0.8 ms per call for a 128 x 4 batch on one CPU core, against
-    0.35 ms for the same arithmetic written out (it is ~2 % of a state-only DroQ update, twice).
+    log-determinant: 0.6-0.8 ms per call for a 128 x 4 batch on one CPU core, against ~0.4 ms
+    for the same arithmetic written out (the difference, twice, is ~4 % of a ``valve_lite``
+    DroQ update; ``bench/updates.py``).
     This class computes, from the same standard-normal draw ``eps`` (same generator calls,
     hence the same action for the same seed)::
 
@@ -40,7 +41,7 @@ class FastTanhNormal(TanhNormal):
     1 - float resolution) up to float rounding; the tests compare both. One difference, in
     saturation only: where the clamp acts (|u| > 7.25 in float32) the gradient through the
     action is tanh's own, 1 - tanh(u)^2, where TorchRL's ``SafeTanh`` uses the clamped value;
-    both are below 2.4e-6 there. Everything else (construction, ``sample``,
+    both are at most 2e-6 there. Everything else (construction, ``sample``,
     ``log_prob`` of given actions, ``deterministic_sample``) is ``TanhNormal``'s.
 
     Args: those of :class:`~torchrl.modules.TanhNormal`.
